@@ -1,0 +1,114 @@
+"""The patchcl command: a thin layer over patchcl.render. Its render flags are built from the fields
+of RenderOptions, so --help documents every option with its default."""
+import argparse
+import dataclasses
+import os
+import sys
+import warnings
+
+from .options import RenderOptions
+
+
+def _add_option_flags(parser):
+    defaults = RenderOptions()
+    for f in dataclasses.fields(RenderOptions):
+        flag = "--" + f.name.replace("_", "-")
+        doc = f.metadata["doc"]
+        default = getattr(defaults, f.name)
+        if f.name == "aovs":
+            parser.add_argument("--aov", dest="aovs", default="", metavar="LIST", help=doc)
+        elif isinstance(default, bool):
+            parser.add_argument(flag, dest=f.name, default=default, action=argparse.BooleanOptionalAction,
+                                help=f"{doc} (default: {'on' if default else 'off'})")
+        else:
+            choices = f.metadata.get("choices")
+            shown = "" if default is None else f" (default: {default})"
+            parser.add_argument(flag, dest=f.name, type=f.metadata["type"], default=default, choices=choices,
+                                metavar=None if choices else f.name.split("_")[-1].upper(), help=doc + shown)
+
+
+def build_parser():
+    parser = argparse.ArgumentParser(
+        prog="patchcl", description="Render bicubic patches by Catmull subdivision on an OpenCL device.")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    r = sub.add_parser("render", help="render a scene to an image",
+                       description="Render a scene file (JSON, see the README) to an image. The output's "
+                                   "extension picks the format: .png .tif .jpg (8-bit sRGB) or .exr "
+                                   "(float linear: R G B A Z and the --aov channels).")
+    r.add_argument("scene", help="scene file (.json)")
+    r.add_argument("-o", "--output", required=True, help="image to write (.png, .tif, .jpg or .exr)")
+    r.add_argument("--stats", action="store_true",
+                   help="print per-stage device times and subdivision statistics")
+    r.add_argument("-q", "--quiet", action="store_true", help="print nothing but warnings and errors")
+    _add_option_flags(r)
+    sub.add_parser("devices", help="list OpenCL platforms and devices",
+                   description="List OpenCL platforms and devices with the P:D indices that --device "
+                               "and PYOPENCL_CTX take.")
+    return parser
+
+
+def _devices():
+    from .device import POCL_PLATFORM, has_atomic64, list_devices
+    found = list_devices()
+    if not found:
+        print("no OpenCL platform found: install PoCL with pip install 'pyopencl[pocl]'")
+        return 1
+    default = next((f"{p}:{d}" for p, d, plat, _ in found if POCL_PLATFORM in plat.name), None)
+    for p, d, plat, dev in found:
+        mark = "  (default)" if f"{p}:{d}" == default else ""
+        z = "atomic64" if has_atomic64(dev) else "two-pass z-buffer"
+        print(f"{p}:{d}  {dev.name.strip()}  [{plat.name.strip()}; {dev.version.strip()}; "
+              f"{dev.max_compute_units} compute units, {dev.global_mem_size / 2**30:.1f} GiB; {z}]{mark}")
+    return 0
+
+
+def _render(args):
+    from . import load_scene, render, write_image
+    from .output import FORMATS
+    ext = os.path.splitext(args.output)[1].lower()
+    if ext not in FORMATS:
+        raise ValueError(f"{args.output}: unsupported image format {ext or '(none)'!r} "
+                         f"(use one of {', '.join(FORMATS)})")
+    folder = os.path.dirname(os.path.abspath(args.output))
+    if not os.path.isdir(folder):
+        raise ValueError(f"{args.output}: folder {folder} does not exist")
+    names = [f.name for f in dataclasses.fields(RenderOptions)]
+    options = RenderOptions(**{n: getattr(args, n) for n in names}).validated()
+    scene = load_scene(args.scene)
+    result = render(scene, options)
+    write_image(args.output, result)
+    if args.stats:
+        print(result.stats.table())
+    if not args.quiet:
+        s = result.stats
+        print(f"wrote {args.output} ({s.width}x{s.height}, {s.patches} patches, {s.total_ms:.0f} ms on "
+              f"{s.device.split(' (')[0]})")
+    return 0
+
+
+def main(argv=None):
+    from .device import DeviceError
+    from .render import RenderError
+    from .scene import SceneError
+    from .subdivide import BudgetError
+    args = build_parser().parse_args(argv)
+
+    def show_warning(message, category, filename, lineno, file=None, line=None):
+        print(f"patchcl: warning: {message}", file=sys.stderr)
+
+    warnings.showwarning = show_warning
+    try:
+        return _devices() if args.command == "devices" else _render(args)
+    except (SceneError, ValueError, OSError, BudgetError, RenderError) as e:
+        print(f"patchcl: error: {e}", file=sys.stderr)
+        return 2
+    except DeviceError as e:
+        print(f"patchcl: error: {e}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("patchcl: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,180 @@
+"""OpenCL devices and programs: device choice, the one defines dict, and the program cache.
+
+Every specialisation of the kernels flows through kernel_defines(); each kernel file is built with
+the subset of those defines it reads (PROGRAM_DEFINES), once per context and defines. pyopencl keeps
+built binaries on disk as well (its cache under ~/.cache/pyopencl, keyed by source, included
+headers, options and device), so a later process skips the compiler.
+"""
+import functools
+import importlib.resources
+import os
+from pathlib import Path
+
+import numpy as np
+import pyopencl as cl
+
+from .records import expected_layout
+
+POCL_PLATFORM = "Portable Computing Language"
+
+# Which defines each kernel file reads (its header comment documents them).
+PROGRAM_DEFINES = {
+    "layout": (),
+    "bound_split": ("MAX_LEVEL", "MAX_EYE_SPLITS", "ZBUF_ATOMIC64"),
+    "sample": ("ZBUF_ATOMIC64",),
+    "shade": ("ZBUF_ATOMIC64", "N_DISTANT", "N_POINT", "HAS_SPECULAR", "TWO_SIDED", "AOV_NORMAL", "AOV_UV"),
+}
+
+
+class DeviceError(RuntimeError):
+    """No usable OpenCL device, or a kernel that does not build; the message says which and why."""
+
+
+def kernel_dir():
+    return Path(str(importlib.resources.files("patchcl.kernels")))
+
+
+def list_devices():
+    """[(platform index, device index, platform, device)] of every OpenCL device present."""
+    try:
+        platforms = cl.get_platforms()
+    except cl.Error:
+        return []
+    out = []
+    for p, platform in enumerate(platforms):
+        try:
+            devices = platform.get_devices()
+        except cl.Error:
+            continue
+        out.extend((p, d, platform, dev) for d, dev in enumerate(devices))
+    return out
+
+
+def select_device(spec=None):
+    """The device named by `spec` ('P', 'P:D' or a piece of a name), else by PYOPENCL_CTX, else PoCL."""
+    if spec is None and os.environ.get("PYOPENCL_CTX"):
+        spec = os.environ["PYOPENCL_CTX"]
+        source = "PYOPENCL_CTX"
+    else:
+        source = "--device"
+    found = list_devices()
+    if not found:
+        raise DeviceError("no OpenCL platform found: install PoCL with pip install 'pyopencl[pocl]'")
+    if spec is None:
+        for _, _, platform, dev in found:
+            if POCL_PLATFORM in platform.name:
+                return dev
+        raise DeviceError("PoCL's CPU device was not found: install it with pip install "
+                          "'pyopencl[pocl]', or pick a device with --device (see 'patchcl devices')")
+    parts = spec.split(":")
+    if all(x.isdigit() for x in parts) and 1 <= len(parts) <= 2:
+        p, d = int(parts[0]), int(parts[1]) if len(parts) == 2 else 0
+        for fp, fd, _, dev in found:
+            if (fp, fd) == (p, d):
+                return dev
+        raise DeviceError(f"{source} {spec!r}: no device {p}:{d} (see 'patchcl devices')")
+    matches = [dev for _, _, platform, dev in found
+               if spec.lower() in platform.name.lower() or spec.lower() in dev.name.lower()]
+    if not matches:
+        raise DeviceError(f"{source} {spec!r}: no platform or device name contains it (see 'patchcl devices')")
+    return matches[0]
+
+
+def describe(dev):
+    return f"{dev.name.strip()} ({dev.platform.name.strip()}, {dev.version.strip()})"
+
+
+def has_atomic64(dev):
+    return "cl_khr_int64_extended_atomics" in dev.extensions
+
+
+@functools.lru_cache(maxsize=None)
+def context_for(dev):
+    """(context, profiling queue) for a device, made once per process."""
+    ctx = cl.Context([dev])
+    queue = cl.CommandQueue(ctx, properties=cl.command_queue_properties.PROFILING_ENABLE)
+    check_layout(ctx, queue)
+    return ctx, queue
+
+
+def _format(value):
+    if isinstance(value, bool):
+        return str(int(value))
+    if isinstance(value, float):
+        return f"{value:.9g}f"
+    return str(value)
+
+
+def build_options(name, defines):
+    return [f"-D{k}={_format(defines[k])}" for k in PROGRAM_DEFINES[name]] + ["-I", str(kernel_dir())]
+
+
+def program_source(name):
+    path = kernel_dir() / f"{name}.cl"
+    # The line marker makes compiler messages point at the real file.
+    return f'#line 1 "{path}"\n' + path.read_text(encoding="utf-8")
+
+
+class Kernels:
+    """The kernels of one built program, each retrieved once (a retrieval costs a new cl.Kernel)."""
+
+    def __init__(self, program):
+        self.program = program
+        self._kernels = {}
+
+    def __getattr__(self, name):
+        if name.startswith("_"):
+            raise AttributeError(name)
+        k = self._kernels.get(name)
+        if k is None:
+            k = self._kernels[name] = cl.Kernel(self.program, name)
+        return k
+
+
+_built = {}
+
+
+def get_kernels(ctx, name, defines):
+    """The kernels of kernels/<name>.cl built for these defines, built once per context and
+    defines: `get_kernels(ctx, "shade", defines).shade(queue, ...)`."""
+    options = build_options(name, defines)
+    key = (ctx.int_ptr, name, tuple(options))
+    kernels = _built.get(key)
+    if kernels is None:
+        try:
+            prog = cl.Program(ctx, program_source(name)).build(options=options)
+        except cl.Error as e:
+            raise DeviceError(f"kernels/{name}.cl failed to build on {describe(ctx.devices[0])} "
+                              f"with options {' '.join(options)}:\n{e}") from None
+        kernels = _built[key] = Kernels(prog)
+    return kernels
+
+
+def check_layout(ctx, queue):
+    """Refuse to run if the compiled structs of records.h differ from host/records.py."""
+    want = expected_layout()
+    out = cl.Buffer(ctx, cl.mem_flags.WRITE_ONLY, 4 * len(want))
+    get_kernels(ctx, "layout", {}).layout_check(queue, (1,), None, out)
+    got = np.empty(len(want), dtype=np.uint32)
+    cl.enqueue_copy(queue, got, out)
+    if got.tolist() != want:
+        raise DeviceError(f"record layouts differ between kernels/records.h {got.tolist()} and "
+                          f"host/records.py {want} on {describe(ctx.devices[0])}")
+
+
+def kernel_defines(scene, options, atomic64):
+    """The one dict of -D defines that specialises the kernels to a scene and its options."""
+    kinds = [light.kind for light in scene.lights]
+    n_lit = kinds.count("distant") + kinds.count("point")
+    used = set(int(m) for m in np.unique(scene.patch_material)) if len(scene.patch_material) else set()
+    return {
+        "MAX_LEVEL": options.max_level,
+        "MAX_EYE_SPLITS": options.max_eye_splits,
+        "ZBUF_ATOMIC64": bool(atomic64),
+        "N_DISTANT": kinds.count("distant"),
+        "N_POINT": kinds.count("point"),
+        "HAS_SPECULAR": n_lit > 0 and any(scene.materials[m].ks > 0 for m in used),
+        "TWO_SIDED": bool(options.two_sided),
+        "AOV_NORMAL": "normal" in options.aovs,
+        "AOV_UV": "uv" in options.aovs,
+    }

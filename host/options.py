@@ -1,0 +1,56 @@
+"""RenderOptions: every knob of a render, with its type, default and one line of doc. The CLI's
+flags are built from these fields (host/cli.py), so the two never disagree."""
+from dataclasses import dataclass, field, fields
+
+AOV_NAMES = ("normal", "uv")
+ZBUFFER_MODES = ("auto", "atomic64", "two-pass")
+
+
+def _opt(default, doc, **extra):
+    return field(default=default, metadata={"doc": doc, **extra})
+
+
+@dataclass
+class RenderOptions:
+    width: int | None = _opt(None, "image width in pixels (default: the scene's image.width)", type=int)
+    height: int | None = _opt(None, "image height in pixels (default: the scene's image.height)", type=int)
+    device: str | None = _opt(None, "OpenCL device: 'P' or 'P:D' indices as in PYOPENCL_CTX (see "
+                                    "'patchcl devices'), or a piece of the platform or device name; "
+                                    "default: PYOPENCL_CTX if set, else PoCL's CPU device", type=str)
+    aovs: tuple = _opt((), "extra outputs, comma-separated: normal (N.x N.y N.z), uv (patch u v)")
+    budget_mib: float = _opt(256.0, "device memory for the subdivision worklist, in MiB; larger "
+                                    "work is done in chunks, depth first", type=float)
+    work_group_size: int = _opt(64, "work-group size of the subdivision kernels", type=int)
+    zbuffer: str = _opt("auto", "z-buffer writes: atomic64 (one 64-bit atom_min), two-pass (32-bit "
+                                "depth min, then payload), auto (atomic64 where the device has it)",
+                        type=str, choices=ZBUFFER_MODES)
+    max_level: int = _opt(30, "most halvings of a patch's parameter range in u and in v (1..30)", type=int)
+    max_eye_splits: int = _opt(16, "most splits of a subpatch straddling the near plane before it "
+                                   "is discarded (and counted)", type=int)
+    two_sided: bool = _opt(True, "shade both sides of a surface (turn the normal to the viewer)")
+    progress: bool = _opt(False, "print progress of the subdivision to stderr")
+
+    def validated(self):
+        """A copy with aovs as a tuple of known names; ValueError naming the option otherwise."""
+        aovs = self.aovs
+        if isinstance(aovs, str):
+            aovs = tuple(a.strip() for a in aovs.split(",") if a.strip())
+        aovs = tuple(dict.fromkeys(aovs))
+        for a in aovs:
+            if a not in AOV_NAMES:
+                raise ValueError(f"aovs: unknown output {a!r} (known: {', '.join(AOV_NAMES)})")
+        for name in ("width", "height", "work_group_size"):
+            v = getattr(self, name)
+            if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 1):
+                raise ValueError(f"{name}: expected a positive integer, got {v!r}")
+        if not (isinstance(self.budget_mib, (int, float)) and self.budget_mib > 0):
+            raise ValueError(f"budget_mib: expected a positive number, got {self.budget_mib!r}")
+        if self.zbuffer not in ZBUFFER_MODES:
+            raise ValueError(f"zbuffer: expected one of {', '.join(ZBUFFER_MODES)}, got {self.zbuffer!r}")
+        if not (isinstance(self.max_level, int) and 1 <= self.max_level <= 30):
+            raise ValueError(f"max_level: expected an integer in 1..30, got {self.max_level!r}")
+        if not (isinstance(self.max_eye_splits, int) and 0 <= self.max_eye_splits <= 255):
+            raise ValueError(f"max_eye_splits: expected an integer in 0..255, got {self.max_eye_splits!r}")
+        out = RenderOptions(**{f.name: getattr(self, f.name) for f in fields(self)})
+        out.aovs = aovs
+        return out

@@ -1,0 +1,49 @@
+"""Numpy mirrors of kernels/records.h (one definition each; host/program.py checks the layouts
+against the compiled kernels before the first render)."""
+import numpy as np
+
+WORK_ITEM = np.dtype([("patch", "<u4"), ("u0", "<u4"), ("v0", "<u4"), ("levels", "<u4")])
+CLIP_PATCH = np.dtype([("x", "<f4", 16), ("y", "<f4", 16), ("w", "<f4", 16)])
+WORLD_PATCH = np.dtype([("x", "<f4", 16), ("y", "<f4", 16), ("z", "<f4", 16)])
+LEAF_SLOT = np.dtype([("sample", "<u4"), ("depth_bits", "<u4")])
+MATERIAL = np.dtype([("color", "<f4", 3), ("ka", "<f4"), ("kd", "<f4"), ("ks", "<f4"),
+                     ("specular_color", "<f4", 3), ("exponent", "<f4")])
+
+NO_SAMPLE = 0xFFFFFFFF
+ZBUF_EMPTY = np.uint64(0xFFFFFFFFFFFFFFFF)
+
+# Subpatch classes, in the order of CLS_* in records.h: one statistics counter each.
+STAT_NAMES = ("leaves", "empty", "offscreen", "behind_eye", "splits", "eye_splits",
+              "eye_discards", "depth_limit", "overflow")
+
+# What layout_check (kernels/layout.cl) reports, computed from the dtypes above.
+def expected_layout():
+    return [WORK_ITEM.itemsize, WORK_ITEM.fields["u0"][1], WORK_ITEM.fields["levels"][1],
+            CLIP_PATCH.itemsize, CLIP_PATCH.fields["y"][1], CLIP_PATCH.fields["w"][1],
+            WORLD_PATCH.itemsize, WORLD_PATCH.fields["y"][1], WORLD_PATCH.fields["z"][1],
+            LEAF_SLOT.itemsize, LEAF_SLOT.fields["depth_bits"][1],
+            MATERIAL.itemsize, MATERIAL.fields["ka"][1], MATERIAL.fields["specular_color"][1],
+            MATERIAL.fields["exponent"][1]]
+
+
+def levels_of(levels):
+    """(lu, lv, eye_splits) of packed `levels` values (numpy arrays or ints)."""
+    return levels & 0xFF, (levels >> 8) & 0xFF, (levels >> 16) & 0xFF
+
+
+def _fmix32(h):
+    h = h ^ (h >> np.uint32(16))
+    h = h * np.uint32(0x85EBCA6B)
+    h = h ^ (h >> np.uint32(13))
+    h = h * np.uint32(0xC2B2AE35)
+    return h ^ (h >> np.uint32(16))
+
+
+def item_hash(patch, u0, v0, levels):
+    """The z-buffer payload of a subpatch (kernels/zbuffer.h: item_hash), on uint32 arrays."""
+    u32 = lambda a: np.asarray(a, dtype=np.uint32)
+    with np.errstate(over="ignore"):
+        h = _fmix32(u32(levels) ^ np.uint32(0x9E3779B9))
+        h = _fmix32(h ^ (u32(v0) * np.uint32(0x85EBCA77)))
+        h = _fmix32(h ^ (u32(u0) * np.uint32(0xC2B2AE3D)))
+        return _fmix32(h ^ (u32(patch) * np.uint32(0x27D4EB2F)))

@@ -1,0 +1,226 @@
+"""The NumPy reference of every kernel stage, in float64, for tests (small images only).
+
+Same algorithm as the kernels, same decisions (leaf test, split direction, culls, caps, z-buffer key
+order by depth then payload hash), but float64 throughout and level by level without a memory
+budget. Tests compare the device with it: where the two differ, the kernel is wrong, or float32
+rounding moved a decision that sat within rounding of a sample point (a boundary tie).
+"""
+from dataclasses import dataclass
+
+import numpy as np
+
+from .camera import make_view
+from .records import STAT_NAMES, item_hash
+
+
+def restriction_matrices(a, b):
+    """(N, 4, 4) matrices mapping cubic control points on [0, 1] to those on [a, b] (bezier.h)."""
+    sa, sb = 1.0 - a, 1.0 - b
+    S = np.empty(a.shape + (4, 4))
+    S[..., 0, :] = np.stack([sa**3, 3 * a * sa**2, 3 * a * a * sa, a**3], -1)
+    S[..., 1, :] = np.stack([sa * sa * sb, sa * sa * b + 2 * a * sa * sb, a * a * sb + 2 * a * sa * b, a * a * b], -1)
+    S[..., 2, :] = np.stack([sa * sb * sb, a * sb * sb + 2 * sa * sb * b, sa * b * b + 2 * a * sb * b, a * b * b], -1)
+    S[..., 3, :] = np.stack([sb**3, 3 * b * sb**2, 3 * b * b * sb, b**3], -1)
+    return S
+
+
+def clip_points(patches, view):
+    """(P, 4, 4, 3) world -> (P, 4, 4, 3) raster-homogeneous (X, Y, W), float64 (patches.to_clip)."""
+    rel = np.asarray(patches, dtype=np.float64) - view.eye
+    return rel @ view.camera_from_world[:3, :3].T @ view.raster_from_camera[:, :3].T
+
+
+@dataclass
+class ReferenceFrame:
+    depth: np.ndarray     # (H, W) float64, +inf where empty
+    patch: np.ndarray     # (H, W) int64, -1 where empty
+    u0: np.ndarray        # (H, W) the winning leaf's integer rectangle
+    v0: np.ndarray
+    levels: np.ndarray    # packed (lu, lv, eye splits) as in records.h
+    counts: dict          # STAT_NAMES -> count
+    items_per_level: list
+
+    @property
+    def covered(self):
+        return np.isfinite(self.depth)
+
+    def uv(self):
+        """(H, W, 2) leaf parameter centres (u, v)."""
+        lu, lv = self.levels & 0xFF, (self.levels >> 8) & 0xFF
+        return np.stack([(self.u0 + 0.5) * 2.0**-lu, (self.v0 + 0.5) * 2.0**-lv], -1)
+
+
+def subdivide(scene, width, height, max_level=30, max_eye_splits=16):
+    """Catmull subdivision of the scene into a z-buffer (kernels/bound_split.cl + sample.cl)."""
+    view = make_view(scene.camera, width, height)
+    clip = clip_points(scene.patches, view)
+    near = view.near
+    counts = dict.fromkeys(STAT_NAMES, 0)
+    patch = np.arange(len(clip), dtype=np.int64)
+    u0 = np.zeros_like(patch); v0 = np.zeros_like(patch)
+    lu = np.zeros_like(patch); lv = np.zeros_like(patch); eye = np.zeros_like(patch)
+    leaves = []
+    items_per_level = []
+    while len(patch):
+        items_per_level.append(len(patch))
+        Su = restriction_matrices(u0 * 2.0**-lu, (u0 + 1) * 2.0**-lu)
+        Sv = restriction_matrices(v0 * 2.0**-lv, (v0 + 1) * 2.0**-lv)
+        sub = np.einsum("npi,nijc,nqj->npqc", Su, clip[patch], Sv).reshape(-1, 16, 3)
+        X, Y, W = sub[..., 0], sub[..., 1], sub[..., 2]
+        cls = np.full(len(patch), -1)
+        along_u = np.ones(len(patch), dtype=bool)
+
+        behind = ~(W.max(1) > near)
+        straddle = ~behind & ~(W.min(1) > near)
+        side_out = ((X < 0).all(1) | (X > width * W).all(1) | (Y < 0).all(1) | (Y > height * W).all(1))
+        cls[behind] = 3
+        cls[straddle & side_out] = 2
+        eye_cases = straddle & ~side_out
+        eye_u = np.where(lu <= lv, lu < max_level, lv >= max_level)
+        discard = (eye >= max_eye_splits) | ((lu >= max_level) & (lv >= max_level))
+        cls[eye_cases & discard] = 6
+        cls[eye_cases & ~discard] = 5
+        along_u[eye_cases] = eye_u[eye_cases]
+
+        front = cls == -1
+        with np.errstate(divide="ignore", invalid="ignore"):
+            x, y = X / W, Y / W
+        xmin, xmax = x.min(1), x.max(1)
+        ymin, ymax = y.min(1), y.max(1)
+        off = front & ((xmax < 0) | (ymax < 0) | (xmin > width) | (ymin > height))
+        cls[off] = 2
+        front &= ~off
+        i0 = np.maximum(np.ceil(np.maximum(xmin - 0.5, -1.0)), 0)
+        i1 = np.minimum(np.floor(np.minimum(xmax - 0.5, width)), width - 1)
+        j0 = np.maximum(np.ceil(np.maximum(ymin - 0.5, -1.0)), 0)
+        j1 = np.minimum(np.floor(np.minimum(ymax - 0.5, height)), height - 1)
+        ni, nj = np.maximum(i1 - i0 + 1, 0), np.maximum(j1 - j0 + 1, 0)
+        cls[front & ((ni == 0) | (nj == 0))] = 1
+        leaf = front & (ni == 1) & (nj == 1)
+        cls[leaf] = 0
+        split = front & (cls == -1)
+
+        xr, yr = x.reshape(-1, 4, 4), y.reshape(-1, 4, 4)
+        eu = (np.abs(np.diff(xr, axis=1)) + np.abs(np.diff(yr, axis=1))).sum(1).max(1)
+        ev = (np.abs(np.diff(xr, axis=2)) + np.abs(np.diff(yr, axis=2))).sum(2).max(1)
+        u = eu >= ev
+        u = np.where(np.where(u, lu >= max_level, lv >= max_level), ~u, u)
+        limit = np.where(u, lu >= max_level, lv >= max_level)
+        cls[split & limit] = 7
+        split &= ~limit
+        along_u[split] = u[split]
+        cls[split] = 4
+
+        for k, name in enumerate(STAT_NAMES[:8]):
+            counts[name] += int((cls == k).sum())
+        if leaf.any():
+            b = np.full(4, 1.0) * np.array([1, 3, 3, 1]) / 8.0
+            centre = np.einsum("p,q,npq->n", b, b, W[leaf].reshape(-1, 4, 4))
+            levels = lu | (lv << 8) | (eye << 16)
+            leaves.append(dict(sample=(j0[leaf] * width + i0[leaf]).astype(np.int64), depth=centre,
+                               hash=item_hash(patch[leaf], u0[leaf], v0[leaf], levels[leaf]).astype(np.int64),
+                               patch=patch[leaf], u0=u0[leaf], v0=v0[leaf], levels=levels[leaf]))
+
+        go = (cls == 4) | (cls == 5)
+        gu = go & along_u
+        gv = go & ~along_u
+        step = np.where(cls == 5, 1, 0)
+        nxt = []
+        for k in (0, 1):
+            nxt.append((patch[gu], 2 * u0[gu] + k, v0[gu], lu[gu] + 1, lv[gu], eye[gu] + step[gu]))
+            nxt.append((patch[gv], u0[gv], 2 * v0[gv] + k, lu[gv], lv[gv] + 1, eye[gv] + step[gv]))
+        patch, u0, v0, lu, lv, eye = (np.concatenate(parts) for parts in zip(*nxt))
+
+    n = width * height
+    frame = ReferenceFrame(depth=np.full(n, np.inf), patch=np.full(n, -1), u0=np.zeros(n, np.int64),
+                           v0=np.zeros(n, np.int64), levels=np.zeros(n, np.int64), counts=counts,
+                           items_per_level=items_per_level)
+    if leaves:
+        L = {k: np.concatenate([d[k] for d in leaves]) for k in leaves[0]}
+        order = np.lexsort((L["hash"], L["depth"], L["sample"]))
+        s = L["sample"][order]
+        first = np.ones(len(s), dtype=bool)
+        first[1:] = s[1:] != s[:-1]
+        win = order[first]
+        for name in ("depth", "patch", "u0", "v0", "levels"):
+            getattr(frame, name)[L["sample"][win]] = L[name][win]
+    for name in ("depth", "patch", "u0", "v0", "levels"):
+        setattr(frame, name, getattr(frame, name).reshape(height, width))
+    return frame
+
+
+def _bernstein(t):
+    s = 1 - t
+    return np.stack([s**3, 3 * t * s * s, 3 * t * t * s, t**3], -1)
+
+
+def _bernstein2(t):
+    s = 1 - t
+    return np.stack([s * s, 2 * t * s, t * t], -1)
+
+
+def evaluate_jet(ctrl, u, v):
+    """Position and derivatives of patches ctrl (N, 4, 4, 3) at (u, v) (N,): dict of (N, 3),
+    derivatives from the difference nets (bezier.h: evaluate_jet)."""
+    Bu, Bv, Du, Dv = _bernstein(u), _bernstein(v), _bernstein2(u), _bernstein2(v)
+    Eu, Ev = np.stack([1 - u, u], -1), np.stack([1 - v, v], -1)
+    d_u = np.diff(ctrl, axis=1)
+    d_v = np.diff(ctrl, axis=2)
+    return dict(p=np.einsum("ni,nj,nijc->nc", Bu, Bv, ctrl),
+                pu=3 * np.einsum("ni,nj,nijc->nc", Du, Bv, d_u),
+                pv=3 * np.einsum("ni,nj,nijc->nc", Bu, Dv, d_v),
+                puu=6 * np.einsum("ni,nj,nijc->nc", Eu, Bv, np.diff(ctrl, 2, axis=1)),
+                pvv=6 * np.einsum("ni,nj,nijc->nc", Bu, Ev, np.diff(ctrl, 2, axis=2)),
+                puv=9 * np.einsum("ni,nj,nijc->nc", Du, Dv, np.diff(d_u, axis=2)))
+
+
+def surface_normal(ctrl, u, v):
+    """normalize(dP/du x dP/dv) with the collapsed-edge limit of bezier.h: surface_normal."""
+    j = evaluate_jet(ctrl, u, v)
+    n = np.cross(j["pu"], j["pv"])
+    scale = (j["pu"] ** 2).sum(-1) * (j["pv"] ** 2).sum(-1)
+    bad = ~((n * n).sum(-1) > 1e-12 * scale) | (scale == 0)
+    su = np.where(u < 0.5, 1.0, -1.0)[:, None]
+    sv = np.where(v < 0.5, 1.0, -1.0)[:, None]
+    limit = (su * (np.cross(j["puu"], j["pv"]) + np.cross(j["pu"], j["puv"]))
+             + sv * (np.cross(j["puv"], j["pv"]) + np.cross(j["pu"], j["pvv"])))
+    n = np.where(bad[:, None], limit, n)
+    c = ctrl.reshape(-1, 16, 3)
+    flat = ~((n * n).sum(-1) > 0)
+    n = np.where(flat[:, None], np.cross(c[:, 15] - c[:, 0], c[:, 12] - c[:, 3]), n)
+    flat = ~((n * n).sum(-1) > 0)
+    n = np.where(flat[:, None], np.array([0.0, 0.0, 1.0]), n)
+    return n / np.linalg.norm(n, axis=-1, keepdims=True), j["p"]
+
+
+def shade(scene, patch, u, v, two_sided=True):
+    """Colour (N, 3) and unflipped normal (N, 3) at the hits (patch, u, v) (kernels/shade.cl),
+    with the eye at the origin of world axes."""
+    eye = np.asarray(scene.camera.eye, dtype=np.float64)
+    ctrl = scene.patches[patch] - eye
+    n, p = surface_normal(ctrl, u, v)
+    V = -p / np.linalg.norm(p, axis=-1, keepdims=True)
+    ns = np.where(((n * V).sum(-1) < 0)[:, None] & two_sided, -n, n)
+    mats = [scene.materials[m] for m in scene.patch_material[patch]]
+    base = np.array([m.color for m in mats]).reshape(-1, 3)
+    ka, kd, ks, ex = (np.array([getattr(m, f) for m in mats]) for f in ("ka", "kd", "ks", "exponent"))
+    spec = np.array([m.specular_color for m in mats]).reshape(-1, 3)
+    col = np.zeros_like(p)
+    for light in scene.lights:
+        rad = np.asarray(light.color) * light.intensity
+        if light.kind == "ambient":
+            col += ka[:, None] * base * rad
+            continue
+        if light.kind == "distant":
+            L = np.broadcast_to(np.asarray(light.to_light, dtype=np.float64), p.shape)
+        else:
+            d = np.asarray(light.position) - eye - p
+            d2 = (d * d).sum(-1, keepdims=True)
+            L, rad = d / np.sqrt(d2), rad / d2
+        nl = (ns * L).sum(-1)
+        lit = nl > 0
+        R = 2 * nl[:, None] * ns - L
+        rv = (R * V).sum(-1)
+        specular = np.where(lit & (rv > 0), ks * np.maximum(rv, 0) ** ex, 0.0)
+        col += (np.where(lit, kd * nl, 0.0)[:, None] * base + specular[:, None] * spec) * rad
+    return col, n

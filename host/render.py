@@ -1,0 +1,168 @@
+"""patchcl.render: one frame, from a scene to numpy arrays and statistics.
+
+The stages, each owned by a host module mirroring a kernel file:
+  patches.py   world patches -> raster-homogeneous (X, Y, W) and eye-relative world, float64 -> float32
+  subdivide.py kernels/bound_split.cl + sample.cl: Catmull subdivision into the 64-bit z-buffer
+  shade.py     kernels/shade.cl: deferred shading of each pixel's winning record
+"""
+from dataclasses import dataclass, field
+import sys
+import time
+
+import numpy as np
+import pyopencl as cl
+
+from . import device as devmod
+from .camera import make_view
+from .options import RenderOptions
+from .patches import to_clip, to_world
+from .records import ZBUF_EMPTY, WORK_ITEM
+from .shade import shade
+from .subdivide import subdivide
+
+MAX_FRAME_BYTES_FRACTION = 0.5  # of the device's global memory, for the frame buffers
+
+
+class RenderError(RuntimeError):
+    """A render that cannot be done as asked (the message says why and what to change)."""
+
+
+@dataclass
+class RenderStats:
+    device: str
+    width: int
+    height: int
+    patches: int
+    zbuffer: str                          # 'atomic64' or 'two-pass'
+    defines: dict
+    stage_ms: dict                        # stage -> device time from profiling events, summed
+    launches: dict                        # stage -> number of launches
+    build_ms: float                       # program builds (0 when cached in this process)
+    total_ms: float                       # wall time of render(), builds excluded
+    items_per_level: list                 # subpatches processed at each subdivision level
+    counts: dict                          # subpatch classes (records.py: STAT_NAMES)
+    chunks: int
+    peak_worklist_bytes: int
+    budget_bytes: int
+    covered_pixels: int
+
+    @property
+    def leaves(self):
+        return self.counts["leaves"]
+
+    def table(self):
+        """The --stats report as text."""
+        lines = [f"device       {self.device}",
+                 f"image        {self.width}x{self.height}, {self.patches} patches, z-buffer {self.zbuffer}",
+                 f"time         {self.total_ms:.2f} ms total (program builds {self.build_ms:.1f} ms, apart)",
+                 "stage          launches    device ms   % of total"]
+        for stage, ms in self.stage_ms.items():
+            share = 100.0 * ms / self.total_ms if self.total_ms else 0.0
+            lines.append(f"  {stage:<12} {self.launches[stage]:>8} {ms:>12.3f} {share:>11.1f}")
+        lines.append(f"  {'host+other':<12} {'':>8} {self.total_ms - sum(self.stage_ms.values()):>12.3f}")
+        lines.append("subpatches per level: " + " ".join(str(n) for n in self.items_per_level))
+        c = self.counts
+        lines += [f"leaves       {c['leaves']} (samples written), {self.covered_pixels} pixels covered",
+                  f"splits       {c['splits']} screen, {c['eye_splits']} at the near plane",
+                  f"culled       {c['offscreen']} off screen, {c['behind_eye']} behind the eye, "
+                  f"{c['empty']} holding no sample",
+                  f"discarded    {c['depth_limit']} at the depth limit, {c['eye_discards']} at the eye-split limit",
+                  f"worklist     peak {self.peak_worklist_bytes / 2**20:.2f} MiB of "
+                  f"{self.budget_bytes / 2**20:.0f} MiB budget, {self.chunks} chunks"]
+        return "\n".join(lines)
+
+
+@dataclass
+class RenderResult:
+    """Images are numpy arrays [row][column][...], row 0 at the top, float32 unless stated."""
+    color: np.ndarray            # (H, W, 3) linear RGB; the background colour where alpha is 0
+    alpha: np.ndarray            # (H, W) 1 where a surface was hit, else 0
+    z: np.ndarray                # (H, W) depth along the view axis, +inf where empty
+    normal: np.ndarray | None    # (H, W, 3) world normal dP/du x dP/dv normalised (aov 'normal')
+    patch: np.ndarray | None     # (H, W) int32 patch index, -1 where empty (aov 'uv')
+    uv: np.ndarray | None        # (H, W, 2) the hit's (u, v) (aov 'uv')
+    stats: RenderStats
+    view: object                 # camera.View: the matrices used
+    aovs: tuple = ()
+    scene_path: str | None = None
+
+
+_warned_two_pass = set()
+
+
+def _zbuffer_mode(dev, options):
+    has64 = devmod.has_atomic64(dev)
+    if options.zbuffer == "atomic64" and not has64:
+        raise RenderError(f"zbuffer atomic64: {devmod.describe(dev)} lacks cl_khr_int64_extended_atomics; "
+                          "use --zbuffer two-pass or auto")
+    atomic64 = has64 if options.zbuffer == "auto" else options.zbuffer == "atomic64"
+    if not atomic64 and not dev.endian_little:
+        raise RenderError(f"the two-pass z-buffer needs a little-endian device; {devmod.describe(dev)} is not")
+    if options.zbuffer == "auto" and not atomic64 and dev.int_ptr not in _warned_two_pass:
+        _warned_two_pass.add(dev.int_ptr)
+        print(f"patchcl: {devmod.describe(dev)} lacks 64-bit atomics: using the two-pass z-buffer",
+              file=sys.stderr)
+    return atomic64
+
+
+def render(scene, options=None):
+    """Render a scene.Scene with RenderOptions; returns a RenderResult."""
+    options = (options or RenderOptions()).validated()
+    width = options.width or scene.width
+    height = options.height or scene.height
+    dev = devmod.select_device(options.device)
+    atomic64 = _zbuffer_mode(dev, options)
+    if options.work_group_size > dev.max_work_group_size:
+        raise RenderError(f"work_group_size {options.work_group_size}: {devmod.describe(dev)} allows at most "
+                          f"{dev.max_work_group_size}")
+    t_build = time.perf_counter()
+    ctx, queue = devmod.context_for(dev)
+    defines = devmod.kernel_defines(scene, options, atomic64)
+    programs = {name: devmod.get_kernels(ctx, name, defines) for name in ("bound_split", "sample", "shade")}
+    programs["atomic64"] = atomic64
+    build_ms = 1e3 * (time.perf_counter() - t_build)
+
+    t0 = time.perf_counter()
+    n = width * height
+    frame_bytes = n * (8 + WORK_ITEM.itemsize + 16 + 4 + 12 * (len(options.aovs)))
+    limit = min(dev.global_mem_size * MAX_FRAME_BYTES_FRACTION, dev.max_mem_alloc_size * 4)
+    if frame_bytes > limit or n * WORK_ITEM.itemsize > dev.max_mem_alloc_size or n >= 2**32:
+        raise RenderError(f"a {width}x{height} image needs {frame_bytes / 2**30:.2f} GiB of frame buffers; "
+                          f"{devmod.describe(dev)} allows {limit / 2**30:.2f} GiB")
+    view = make_view(scene.camera, width, height)
+    clip_np = to_clip(scene.patches, view)
+    world_np = to_world(scene.patches, view)
+    mf = cl.mem_flags
+    events = []
+    clip_g = cl.Buffer(ctx, mf.READ_ONLY, max(1, clip_np.nbytes))
+    if len(clip_np):
+        events.append(("upload", cl.enqueue_copy(queue, clip_g, clip_np, is_blocking=False)))
+    zbuf_g = cl.Buffer(ctx, mf.READ_WRITE, 8 * n)
+    zrec_g = cl.Buffer(ctx, mf.READ_WRITE, WORK_ITEM.itemsize * n)
+    events.append(("clear", cl.enqueue_fill_buffer(queue, zbuf_g, np.uint8(0xFF), 0, 8 * n)))
+
+    sub = subdivide(queue, programs, clip_g, len(clip_np), width, height, view.near,
+                    zbuf_g, zrec_g, options)
+    images, shade_events = shade(queue, programs["shade"], defines, zbuf_g, zrec_g, world_np,
+                                 scene.patch_material, scene, view)
+    total_ms = 1e3 * (time.perf_counter() - t0)
+
+    stage_ms, launches = {}, {}
+    for stage, ev in events + sub.events + shade_events:
+        stage_ms[stage] = stage_ms.get(stage, 0.0) + 1e-6 * (ev.profile.end - ev.profile.start)
+        launches[stage] = launches.get(stage, 0) + 1
+    rgba = images["rgba"]
+    stats = RenderStats(
+        device=devmod.describe(dev), width=width, height=height, patches=len(clip_np),
+        zbuffer="atomic64" if atomic64 else "two-pass", defines=defines, stage_ms=stage_ms,
+        launches=launches, build_ms=build_ms, total_ms=total_ms, items_per_level=sub.items_per_level,
+        counts=sub.counts, chunks=sub.chunks, peak_worklist_bytes=sub.peak_bytes,
+        budget_bytes=sub.bytes_budget, covered_pixels=int(np.count_nonzero(rgba[..., 3])))
+    patch = uv = None
+    if "patch_uv" in images:
+        puv = images["patch_uv"]
+        patch = puv[..., 0].astype(np.int32)
+        uv = np.ascontiguousarray(puv[..., 1:])
+    return RenderResult(color=np.ascontiguousarray(rgba[..., :3]), alpha=np.ascontiguousarray(rgba[..., 3]),
+                        z=images["depth"], normal=images.get("normal"), patch=patch, uv=uv, stats=stats,
+                        view=view, aovs=options.aovs, scene_path=scene.path)

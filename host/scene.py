@@ -1,0 +1,880 @@
+"""Scene files: a JSON description of what to render, and the Newell ``.bpt`` patch format.
+
+A scene is one JSON object. It names the image size, the camera, the lights, the materials and the
+objects, each object being a set of bicubic Bezier patches that come from a ``.bpt`` file or are
+written inline. `load_scene` reads a scene file and returns a validated `Scene` whose patches are
+already in world space; any mistake raises `SceneError` with a message that names the file, the key
+path and the reason, for example::
+
+    scenes/x.json: objects[2].transform.scale: expected 3 numbers, got 2
+    scenes/x.json: camera.fov_y: expected a number in (0, 180), got "wide"
+    scenes/x.json: objects[0].material: unknown material 'gold' (known: glaze)
+    scenes/x.json:3:15: invalid JSON: Expecting ',' delimiter
+    scenes/teapot.bpt:17: expected 3 numbers, got 2
+
+Unknown keys are not errors: each one gives a `SceneWarning` (``objects[0].colour: unknown key
+(ignored)``) and is listed in `Scene.warnings`.
+
+## Conventions
+
+* **number**: a JSON integer or float, finite (no ``NaN`` or ``Infinity``); ``true``/``false`` are
+  never numbers.
+* **integer**: a JSON integer; ``512.0`` is not an integer.
+* **vector**: a list of 3 numbers ``[x, y, z]``.
+* **colour**: a list of 3 numbers, each ``>= 0`` (linear RGB; values above 1 are allowed).
+* A key that is absent takes its default; ``null`` is not the same as absent and is an error.
+* Relative file names (``"bpt"``) resolve against the folder of the scene file.
+* World space is right-handed; angles are in degrees.
+
+## Top level
+
+| key         | type             | default            | meaning                                      |
+|-------------|------------------|--------------------|----------------------------------------------|
+| `image`     | object           | see below          | image size and background                    |
+| `camera`    | object           | **required**       | the pinhole camera                           |
+| `lights`    | list of lights   | a headlight setup  | light sources; `[]` means no lights at all   |
+| `materials` | object           | `{}`               | maps a material name to a material           |
+| `objects`   | list of objects  | **required**       | the geometry; `[]` is a valid empty scene    |
+
+When `lights` is absent the scene gets two lights: an ambient light of intensity 0.1 and a white
+distant light of intensity 1 shining from the eye, i.e. with `to_light` = the direction from
+`camera.look_at` towards `camera.eye` (a headlight).
+
+## `image`
+
+| key          | type    | default     | meaning                                       |
+|--------------|---------|-------------|-----------------------------------------------|
+| `width`      | integer | `512`       | image width in pixels, `>= 1`                 |
+| `height`     | integer | `512`       | image height in pixels, `>= 1`                |
+| `background` | colour  | `[0, 0, 0]` | colour of pixels that no patch covers         |
+
+## `camera`
+
+| key       | type   | default     | meaning                                                        |
+|-----------|--------|-------------|----------------------------------------------------------------|
+| `eye`     | vector | **required**| position of the eye                                            |
+| `look_at` | vector | **required**| the point at the centre of the image; must differ from `eye`   |
+| `up`      | vector | `[0, 0, 1]` | which way is up; non-zero and not parallel to `look_at - eye`  |
+| `fov_y`   | number | `40`        | vertical field of view in degrees, in (0, 180) exclusive       |
+| `near`    | number | `0.01`      | near clipping distance along the view axis, `> 0`              |
+
+## `lights` (each item)
+
+| key         | type   | default      | meaning                                                          |
+|-------------|--------|--------------|------------------------------------------------------------------|
+| `type`      | string | **required** | `"ambient"`, `"distant"` or `"point"`                            |
+| `color`     | colour | `[1, 1, 1]`  | colour of the light                                              |
+| `intensity` | number | `1`          | multiplies `color`, `>= 0`                                       |
+| `to_light`  | vector | **required** for `distant` | direction from the surface towards the light; normalised on load; must be non-zero |
+| `position`  | vector | **required** for `point`   | position of the light; its light falls off with the inverse square of the distance |
+
+`to_light` is read only for distant lights and `position` only for point lights; on other light
+types they are unknown keys.
+
+## `materials` (each value; the key is the material's name)
+
+| key              | type   | default           | meaning                                           |
+|------------------|--------|-------------------|---------------------------------------------------|
+| `color`          | colour | `[0.8, 0.8, 0.8]` | base colour                                       |
+| `ka`             | number | `1`               | ambient coefficient (times ambient lights, times `color`), `>= 0` |
+| `kd`             | number | `1`               | diffuse coefficient (times `color`), `>= 0`       |
+| `ks`             | number | `0`               | specular coefficient (times `specular_color`), `>= 0` |
+| `specular_color` | colour | `[1, 1, 1]`       | colour of highlights                              |
+| `exponent`       | number | `20`              | Phong exponent, `> 0`                             |
+
+An object without `material` uses the material named `"default"`: the scene's own if it defines
+one, else the built-in one (colour 0.8 grey, `ka` 1, `kd` 1, `ks` 0).
+
+## `objects` (each item)
+
+| key         | type            | default        | meaning                                               |
+|-------------|-----------------|----------------|-------------------------------------------------------|
+| `name`      | string          | `"objects[i]"` | a name for messages and statistics                    |
+| `bpt`       | string          | -              | a Newell `.bpt` file, relative to the scene's folder  |
+| `patches`   | list of patches | -              | inline patches: `patches[k][i][j] = [x, y, z]`        |
+| `material`  | string          | `"default"`    | name of a material in `materials`                     |
+| `transform` | object          | identity       | object-to-world transform, see below                  |
+
+Each object has exactly one of `bpt` and `patches`. An inline patch is 4 rows of 4 control points;
+`i` runs along the patch parameter u and `j` along v.
+
+## `transform`
+
+| key         | type                        | default      | meaning                                        |
+|-------------|-----------------------------|--------------|------------------------------------------------|
+| `matrix`    | 4 lists of 4 numbers        | -            | row-major affine matrix M, `p' = M @ [x, y, z, 1]`; the last row must be `[0, 0, 0, 1]` and M must not be singular |
+| `scale`     | number or 3 numbers         | `1`          | scale factors along x, y, z; none may be zero  |
+| `rotate`    | `[angle, ax, ay, az]`       | no rotation  | right-handed rotation by `angle` degrees about the axis `(ax, ay, az)`, which must be non-zero |
+| `translate` | vector                      | `[0, 0, 0]`  | translation                                    |
+
+`matrix` cannot be combined with the other three. Otherwise the transform is
+`p' = T @ R @ S @ p`: scale first, then rotate, then translate. A transform with a negative
+determinant (a mirror) reverses the orientation of the patches.
+
+## Example
+
+```json
+{
+  "image":  {"width": 512, "height": 512, "background": [0, 0, 0]},
+  "camera": {"eye": [3.6, -10.2, 5.7], "look_at": [0.2, 0, 1.4], "up": [0, 0, 1],
+             "fov_y": 35, "near": 1},
+  "lights": [
+    {"type": "ambient", "color": [1, 1, 1], "intensity": 0.12},
+    {"type": "distant", "to_light": [-0.4, -0.6, 1.0], "color": [1, 1, 1], "intensity": 1.0},
+    {"type": "point", "position": [0, 0, 10], "intensity": 50}
+  ],
+  "materials": {
+    "glaze": {"color": [0.85, 0.55, 0.30], "ka": 1.0, "kd": 0.8, "ks": 0.45,
+              "specular_color": [1, 1, 1], "exponent": 40}
+  },
+  "objects": [
+    {"name": "teapot", "bpt": "teapot.bpt", "material": "glaze",
+     "transform": {"scale": 1.0, "rotate": [90, 0, 0, 1], "translate": [0, 0, 0]}},
+    {"name": "tile", "material": "glaze",
+     "patches": [[[[0, 0, 0], [0, 1, 0], [0, 2, 0], [0, 3, 0]],
+                  [[1, 0, 0], [1, 1, 0], [1, 2, 0], [1, 3, 0]],
+                  [[2, 0, 0], [2, 1, 0], [2, 2, 0], [2, 3, 0]],
+                  [[3, 0, 0], [3, 1, 0], [3, 2, 0], [3, 3, 0]]]]}
+  ]
+}
+```
+
+## The Newell `.bpt` format
+
+A text file of whitespace-separated numbers, read line by line (blank lines and extra spaces are
+fine). The first line holds the number of patches. Each patch is a line `3 3` (its degrees in u and
+v; only bicubic patches are supported) followed by 16 lines `x y z`; control point `k = 4*i + j`
+has `i` along u and `j` along v. The count must match the patches present, and nothing may follow
+the last patch. Errors name the `.bpt` file and the 1-based line number; patches and control points
+are counted from 0, as in ``scenes/teapot.bpt: patch 5: control point 3 is not finite``.
+"""
+from __future__ import annotations
+
+import json
+import math
+import numbers
+import os
+import re
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+__all__ = [
+    "SceneError",
+    "SceneWarning",
+    "Camera",
+    "Light",
+    "Material",
+    "ObjectInfo",
+    "Scene",
+    "load_scene",
+    "scene_from_dict",
+    "load_bpt",
+    "LIGHT_KINDS",
+    "DEFAULT_MATERIAL",
+]
+
+Vec3 = tuple[float, float, float]
+
+#: The file name used in messages for scenes that come from a dict rather than a file.
+DICT_LABEL = "<scene>"
+
+
+class SceneError(ValueError):
+    """A user mistake in a scene; str() is the full message, starting with the file name."""
+
+
+class SceneWarning(UserWarning):
+    """Something in a scene that is ignored rather than refused, such as an unknown key."""
+
+
+@dataclass(frozen=True)
+class Camera:
+    """A pinhole camera; `up` is as given (not normalised or orthogonalised)."""
+
+    eye: Vec3
+    look_at: Vec3
+    up: Vec3
+    fov_y: float  # degrees, in (0, 180) exclusive
+    near: float  # > 0, distance along the view axis
+
+
+@dataclass(frozen=True)
+class Light:
+    """A light source; which of `to_light` and `position` is set depends on `kind`."""
+
+    kind: str  # 'ambient' | 'distant' | 'point'
+    color: Vec3 = (1.0, 1.0, 1.0)  # each >= 0
+    intensity: float = 1.0  # >= 0
+    to_light: Vec3 | None = None  # distant only: unit vector from the surface towards the light
+    position: Vec3 | None = None  # point only (inverse-square falloff, done by the renderer)
+
+
+@dataclass(frozen=True)
+class Material:
+    """Phong shading parameters, used with the lights as the field comments say."""
+
+    name: str
+    color: Vec3 = (0.8, 0.8, 0.8)  # base colour
+    ka: float = 1.0  # ambient coefficient (times ambient lights, times color)
+    kd: float = 1.0  # diffuse coefficient (times color)
+    ks: float = 0.0  # specular coefficient (times specular_color)
+    specular_color: Vec3 = (1.0, 1.0, 1.0)
+    exponent: float = 20.0  # Phong exponent, > 0
+
+
+@dataclass(frozen=True)
+class ObjectInfo:
+    """Where one scene object's patches lie in `Scene.patches`."""
+
+    name: str  # the object's "name" key, or "objects[i]"
+    first_patch: int  # index of its first patch in Scene.patches
+    count: int
+    material: int  # index into Scene.materials
+
+
+@dataclass
+class Scene:
+    """A validated scene, ready to render: every patch is in world space."""
+
+    path: str | None  # the scene file, as given (None for dicts)
+    width: int
+    height: int
+    background: Vec3
+    camera: Camera
+    lights: tuple[Light, ...]
+    materials: tuple[Material, ...]
+    patches: np.ndarray  # (P, 4, 4, 3) float64, world space; C[i][j]: i along u, j along v
+    patch_material: np.ndarray  # (P,) int32 index into materials
+    objects: tuple[ObjectInfo, ...]
+    warnings: tuple[str, ...]  # every warning message emitted while loading
+
+
+LIGHT_KINDS = ("ambient", "distant", "point")
+DEFAULT_MATERIAL = Material(name="default")
+
+_TOP_KEYS = ("image", "camera", "lights", "materials", "objects")
+_IMAGE_KEYS = ("width", "height", "background")
+_CAMERA_KEYS = ("eye", "look_at", "up", "fov_y", "near")
+_LIGHT_KEYS = {
+    "ambient": ("type", "color", "intensity"),
+    "distant": ("type", "color", "intensity", "to_light"),
+    "point": ("type", "color", "intensity", "position"),
+}
+_LIGHT_REQUIRED = {"ambient": (), "distant": ("to_light",), "point": ("position",)}
+_MATERIAL_KEYS = ("color", "ka", "kd", "ks", "specular_color", "exponent")
+_OBJECT_KEYS = ("name", "bpt", "patches", "material", "transform")
+_TRANSFORM_KEYS = ("matrix", "scale", "rotate", "translate")
+
+_DEFAULT_AMBIENT_INTENSITY = 0.1
+# Below this sine of the angle between `up` and the view direction, the camera has no defined roll.
+_PARALLEL_TOLERANCE = 1e-9
+
+
+# --------------------------------------------------------------------------------------------
+# Validation helpers. Each raises _Invalid(where, reason); the caller adds the file name.
+
+
+class _Invalid(Exception):
+    """A validation failure at key path `where`; becomes a SceneError once the file is known."""
+
+    def __init__(self, where: str, reason: str) -> None:
+        super().__init__(where, reason)
+        self.where = where
+        self.reason = reason
+
+
+def _message(file_label: str, where: str, reason: str) -> str:
+    return f"{file_label}: {where}: {reason}" if where else f"{file_label}: {reason}"
+
+
+def _key(where: str, key: Any) -> str:
+    """The key path of `key` inside the object at `where`: `camera.eye`, `materials["a b"]`."""
+    if isinstance(key, str) and key.isidentifier():
+        return f"{where}.{key}" if where else key
+    try:
+        shown = json.dumps(key)
+    except (TypeError, ValueError):
+        shown = repr(key)
+    return f"{where}[{shown}]"
+
+
+def _index(where: str, i: int) -> str:
+    return f"{where}[{i}]"
+
+
+def _is_number(value: Any) -> bool:
+    return isinstance(value, numbers.Real) and not isinstance(value, (bool, np.bool_))
+
+
+def _is_list(value: Any) -> bool:
+    # Tuples and arrays are accepted so that scenes built in Python need not convert them.
+    if isinstance(value, np.ndarray):
+        return value.ndim >= 1
+    return isinstance(value, (list, tuple))
+
+
+def _format_number(value: Any) -> str:
+    if isinstance(value, (int, np.integer)):
+        text = str(value)
+        return text if len(text) <= 20 else f"an integer of {len(text)} digits"
+    x = _to_float(value)
+    if math.isnan(x):
+        return "NaN"
+    if math.isinf(x):
+        return "Infinity" if x > 0 else "-Infinity"
+    return repr(x)
+
+
+def _describe(value: Any) -> str:
+    """A short JSON-like rendering of `value` for the 'got ...' part of messages."""
+    if isinstance(value, str):
+        return json.dumps(value if len(value) <= 40 else value[:37] + "...")
+    if _is_number(value):
+        return _format_number(value)
+    try:
+        text = json.dumps(value)
+    except (TypeError, ValueError, RecursionError):
+        return f"a {type(value).__name__}"
+    if len(text) <= 40:
+        return text
+    if _is_list(value):
+        return f"a list of {len(value)} items"
+    if isinstance(value, dict):
+        return f"an object with {len(value)} keys"
+    return f"a {type(value).__name__}"
+
+
+def _to_float(value: Any) -> float:
+    try:
+        return float(value)
+    except OverflowError:  # an integer too large for a float
+        return math.inf if value > 0 else -math.inf
+
+
+def _number(
+    value: Any,
+    where: str,
+    *,
+    lo: float | None = None,
+    hi: float | None = None,
+    lo_open: bool = False,
+    hi_open: bool = False,
+    finite: bool = True,
+) -> float:
+    """A number, optionally within bounds; `finite=False` lets NaN and infinities through."""
+    if lo is not None and hi is not None:
+        expected = f"a number in {'(' if lo_open else '['}{lo:g}, {hi:g}{')' if hi_open else ']'}"
+    elif lo is not None:
+        expected = f"a number {'>' if lo_open else '>='} {lo:g}"
+    else:
+        expected = "a finite number" if finite else "a number"
+    if not _is_number(value):
+        raise _Invalid(where, f"expected {expected}, got {_describe(value)}")
+    x = _to_float(value)
+    if finite and not math.isfinite(x):
+        raise _Invalid(where, f"expected {expected}, got {_describe(value)}")
+    too_low = lo is not None and (x <= lo if lo_open else x < lo)
+    too_high = hi is not None and (x >= hi if hi_open else x > hi)
+    if too_low or too_high:
+        raise _Invalid(where, f"expected {expected}, got {_describe(value)}")
+    return x
+
+
+def _integer(value: Any, where: str, *, lo: int) -> int:
+    if not isinstance(value, (int, np.integer)) or isinstance(value, (bool, np.bool_)) or value < lo:
+        raise _Invalid(where, f"expected an integer >= {lo}, got {_describe(value)}")
+    return int(value)
+
+
+def _string(value: Any, where: str) -> str:
+    if not isinstance(value, str):
+        raise _Invalid(where, f"expected a string, got {_describe(value)}")
+    return value
+
+
+def _list(value: Any, where: str, what: str) -> Sequence[Any]:
+    if not _is_list(value):
+        raise _Invalid(where, f"expected {what}, got {_describe(value)}")
+    return value
+
+
+def _object(value: Any, where: str, what: str = "an object") -> dict:
+    if not isinstance(value, dict):
+        raise _Invalid(where, f"expected {what}, got {_describe(value)}")
+    return value
+
+
+def _numbers(
+    value: Any, where: str, count: int, *, what: str | None = None, **bounds: Any
+) -> tuple[float, ...]:
+    """Exactly `count` numbers; `bounds` are passed to `_number` for each element."""
+    what = what or f"{count} numbers"
+    if not _is_list(value):
+        raise _Invalid(where, f"expected a list of {what}, got {_describe(value)}")
+    if len(value) != count:
+        raise _Invalid(where, f"expected {what}, got {len(value)}")
+    return tuple(_number(x, _index(where, k), **bounds) for k, x in enumerate(value))
+
+
+def _vec3(value: Any, where: str) -> Vec3:
+    return _numbers(value, where, 3)  # type: ignore[return-value]
+
+
+def _color(value: Any, where: str) -> Vec3:
+    return _numbers(value, where, 3, lo=0.0)  # type: ignore[return-value]
+
+
+def _choice(value: Any, where: str, allowed: Sequence[str], what: str) -> str:
+    listing = ", ".join(allowed)
+    if not isinstance(value, str):
+        raise _Invalid(where, f"expected one of {listing}, got {_describe(value)}")
+    if value not in allowed:
+        raise _Invalid(where, f"unknown {what} {_describe(value)} (allowed: {listing})")
+    return value
+
+
+def _unit(v: Sequence[float]) -> np.ndarray | None:
+    """`v` normalised, or None for the zero vector; safe for huge components."""
+    a = np.asarray(v, dtype=np.float64)
+    biggest = float(np.max(np.abs(a)))
+    if biggest == 0.0:
+        return None
+    a = a / biggest
+    return a / np.linalg.norm(a)
+
+
+# --------------------------------------------------------------------------------------------
+# Geometry: transforms and inline patches.
+
+
+def _cos_sin_degrees(angle: float) -> tuple[float, float]:
+    """cos and sin of an angle in degrees, exact for multiples of 90 degrees."""
+    quarter, rest = divmod(angle, 90.0)
+    if rest == 0.0:
+        return ((1.0, 0.0), (0.0, 1.0), (-1.0, 0.0), (0.0, -1.0))[int(quarter) % 4]
+    radians = math.radians(angle)
+    return math.cos(radians), math.sin(radians)
+
+
+def _rotation(angle: float, axis: np.ndarray) -> np.ndarray:
+    """Right-handed rotation by `angle` degrees about the unit vector `axis` (Rodrigues)."""
+    c, s = _cos_sin_degrees(angle)
+    x, y, z = axis
+    cross = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+    return c * np.eye(3) + s * cross + (1.0 - c) * np.outer(axis, axis)
+
+
+def _affine_matrix(value: Any, where: str) -> np.ndarray:
+    rows = _list(value, where, "4 rows of 4 numbers")
+    if len(rows) != 4:
+        raise _Invalid(where, f"expected 4 rows of 4 numbers, got {len(rows)} rows")
+    m = np.array([_numbers(row, _index(where, i), 4) for i, row in enumerate(rows)])
+    if not np.array_equal(m[3], [0.0, 0.0, 0.0, 1.0]):
+        raise _Invalid(
+            where, "only affine transforms are supported (the last row must be [0, 0, 0, 1])"
+        )
+    linear = m[:3, :3]
+    size = float(np.max(np.abs(linear)))
+    if size == 0.0 or abs(np.linalg.det(linear / size)) < 1e-12:
+        raise _Invalid(where, "the matrix is singular (it would flatten the object)")
+    return m
+
+
+def _scale_factors(value: Any, where: str) -> tuple[float, ...]:
+    if _is_number(value):
+        factors = (_number(value, where),) * 3
+    elif _is_list(value):
+        factors = _numbers(value, where, 3)
+    else:
+        raise _Invalid(where, f"expected a number or 3 numbers, got {_describe(value)}")
+    if 0.0 in factors:
+        raise _Invalid(where, f"scale factors must be non-zero, got {_describe(value)}")
+    return factors
+
+
+def _apply_transform(matrix: np.ndarray, patches: np.ndarray) -> np.ndarray:
+    return patches @ matrix[:3, :3].T + matrix[:3, 3]
+
+
+def _inline_patches(value: Any, where: str) -> np.ndarray:
+    items = _list(value, where, "a list of patches")
+    out = np.empty((len(items), 4, 4, 3), dtype=np.float64)
+    for k, patch in enumerate(items):
+        patch_where = _index(where, k)
+        rows = _list(patch, patch_where, "4 rows of 4 control points")
+        if len(rows) != 4:
+            raise _Invalid(patch_where, f"expected 4 rows of 4 control points, got {len(rows)} rows")
+        for i, row in enumerate(rows):
+            row_where = _index(patch_where, i)
+            points = _list(row, row_where, "4 control points")
+            if len(points) != 4:
+                raise _Invalid(row_where, f"expected 4 control points, got {len(points)}")
+            for j, point in enumerate(points):
+                out[k, i, j] = _numbers(point, _index(row_where, j), 3, finite=False)
+        bad = ~np.isfinite(out[k]).all(axis=2)
+        if bad.any():
+            i, j = np.argwhere(bad)[0]
+            raise _Invalid(patch_where, f"control point [{i}][{j}] is not finite")
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# The scene reader: walks the JSON tree, collecting warnings.
+
+
+class _SceneReader:
+    def __init__(self, file_label: str, base_dir: str) -> None:
+        self.file_label = file_label
+        self.base_dir = base_dir
+        self.warnings: list[str] = []
+
+    def warn(self, where: str, reason: str) -> None:
+        message = _message(self.file_label, where, reason)
+        self.warnings.append(message)
+        warnings.warn(message, SceneWarning, stacklevel=2)
+
+    def check_keys(
+        self, obj: dict, where: str, allowed: Sequence[str], required: Sequence[str] = ()
+    ) -> dict:
+        """Warn about keys outside `allowed`; fail on a missing `required` key."""
+        for key in obj:
+            if key not in allowed:
+                self.warn(_key(where, key), "unknown key (ignored)")
+        for key in required:
+            if key not in obj:
+                raise _Invalid(_key(where, key), "required key is missing")
+        return obj
+
+    def fields(
+        self, value: Any, where: str, allowed: Sequence[str], required: Sequence[str] = ()
+    ) -> dict:
+        return self.check_keys(_object(value, where), where, allowed, required)
+
+    def read(self, data: Any, path: str | None) -> Scene:
+        if not isinstance(data, dict):
+            raise _Invalid("", f"expected a JSON object at the top level, got {_describe(data)}")
+        root = self.check_keys(data, "", _TOP_KEYS, required=("camera",))
+        width, height, background = self.image(root.get("image", {}))
+        camera = self.camera(root["camera"])
+        materials = self.materials(root.get("materials", {}))
+        lights = self.lights(root["lights"], camera) if "lights" in root else _default_lights(camera)
+        if "objects" not in root:
+            raise _Invalid("objects", "required key is missing (use [] for an empty scene)")
+        patches, patch_material, objects, uses_builtin = self.objects(root["objects"], materials)
+        material_list = list(materials.values())
+        if uses_builtin:
+            material_list.append(DEFAULT_MATERIAL)
+        return Scene(
+            path=path,
+            width=width,
+            height=height,
+            background=background,
+            camera=camera,
+            lights=lights,
+            materials=tuple(material_list),
+            patches=patches,
+            patch_material=patch_material,
+            objects=objects,
+            warnings=tuple(self.warnings),
+        )
+
+    def image(self, value: Any) -> tuple[int, int, Vec3]:
+        f = self.fields(value, "image", _IMAGE_KEYS)
+        width = _integer(f.get("width", 512), "image.width", lo=1)
+        height = _integer(f.get("height", 512), "image.height", lo=1)
+        background = _color(f.get("background", (0.0, 0.0, 0.0)), "image.background")
+        return width, height, background
+
+    def camera(self, value: Any) -> Camera:
+        f = self.fields(value, "camera", _CAMERA_KEYS, required=("eye", "look_at"))
+        eye = _vec3(f["eye"], "camera.eye")
+        look_at = _vec3(f["look_at"], "camera.look_at")
+        up = _vec3(f.get("up", (0.0, 0.0, 1.0)), "camera.up")
+        fov_y = _number(f.get("fov_y", 40.0), "camera.fov_y", lo=0, hi=180, lo_open=True, hi_open=True)
+        near = _number(f.get("near", 0.01), "camera.near", lo=0, lo_open=True)
+        view = _unit(np.subtract(look_at, eye))
+        if view is None:
+            raise _Invalid("camera.look_at", f"must differ from camera.eye, both are {_describe(eye)}")
+        up_unit = _unit(up)
+        if up_unit is None:
+            raise _Invalid("camera.up", "must be a non-zero vector")
+        if np.linalg.norm(np.cross(view, up_unit)) < _PARALLEL_TOLERANCE:
+            raise _Invalid("camera.up", "must not be parallel to the view direction (look_at - eye)")
+        return Camera(eye=eye, look_at=look_at, up=up, fov_y=fov_y, near=near)
+
+    def lights(self, value: Any, camera: Camera) -> tuple[Light, ...]:
+        items = _list(value, "lights", "a list of lights")
+        return tuple(self.light(item, _index("lights", i)) for i, item in enumerate(items))
+
+    def light(self, value: Any, where: str) -> Light:
+        obj = _object(value, where)
+        if "type" not in obj:
+            kinds = ", ".join(LIGHT_KINDS)
+            raise _Invalid(_key(where, "type"), f"required key is missing (one of {kinds})")
+        kind = _choice(obj["type"], _key(where, "type"), LIGHT_KINDS, "light type")
+        f = self.check_keys(obj, where, _LIGHT_KEYS[kind], required=_LIGHT_REQUIRED[kind])
+        color = _color(f.get("color", (1.0, 1.0, 1.0)), _key(where, "color"))
+        intensity = _number(f.get("intensity", 1.0), _key(where, "intensity"), lo=0)
+        to_light = position = None
+        if kind == "distant":
+            direction = _unit(_vec3(f["to_light"], _key(where, "to_light")))
+            if direction is None:
+                raise _Invalid(_key(where, "to_light"), "must be a non-zero vector")
+            to_light = tuple(float(c) for c in direction)
+        elif kind == "point":
+            position = _vec3(f["position"], _key(where, "position"))
+        return Light(kind=kind, color=color, intensity=intensity, to_light=to_light, position=position)
+
+    def materials(self, value: Any) -> dict[str, Material]:
+        obj = _object(value, "materials", "an object mapping names to materials")
+        result: dict[str, Material] = {}
+        for name, spec in obj.items():
+            if not isinstance(name, str):
+                raise _Invalid("materials", f"material names must be strings, got {_describe(name)}")
+            result[name] = self.material(name, spec, _key("materials", name))
+        return result
+
+    def material(self, name: str, value: Any, where: str) -> Material:
+        f = self.fields(value, where, _MATERIAL_KEYS)
+        d = DEFAULT_MATERIAL
+        return Material(
+            name=name,
+            color=_color(f.get("color", d.color), _key(where, "color")),
+            ka=_number(f.get("ka", d.ka), _key(where, "ka"), lo=0),
+            kd=_number(f.get("kd", d.kd), _key(where, "kd"), lo=0),
+            ks=_number(f.get("ks", d.ks), _key(where, "ks"), lo=0),
+            specular_color=_color(f.get("specular_color", d.specular_color), _key(where, "specular_color")),
+            exponent=_number(f.get("exponent", d.exponent), _key(where, "exponent"), lo=0, lo_open=True),
+        )
+
+    def objects(
+        self, value: Any, materials: dict[str, Material]
+    ) -> tuple[np.ndarray, np.ndarray, tuple[ObjectInfo, ...], bool]:
+        """All objects' patches, their material indices, the ObjectInfos, and whether the
+        built-in default material is used (it then takes the index after the defined ones)."""
+        items = _list(value, "objects", "a list of objects")
+        index_of = {name: i for i, name in enumerate(materials)}
+        builtin_index = len(materials)
+        chunks: list[np.ndarray] = []
+        infos: list[ObjectInfo] = []
+        uses_builtin = False
+        first = 0
+        for i, item in enumerate(items):
+            where = _index("objects", i)
+            name, material_name, patches = self.object(item, where, materials)
+            material = index_of.get(material_name, builtin_index)
+            uses_builtin = uses_builtin or material == builtin_index
+            chunks.append(patches)
+            infos.append(ObjectInfo(name=name, first_patch=first, count=len(patches), material=material))
+            first += len(patches)
+        all_patches = np.concatenate(chunks) if chunks else np.zeros((0, 4, 4, 3))
+        patch_material = np.repeat(
+            np.array([info.material for info in infos], dtype=np.int32),
+            [info.count for info in infos],
+        ).astype(np.int32)
+        all_patches = np.ascontiguousarray(all_patches, dtype=np.float64)
+        return all_patches, patch_material, tuple(infos), uses_builtin
+
+    def object(
+        self, value: Any, where: str, materials: dict[str, Material]
+    ) -> tuple[str, str, np.ndarray]:
+        """The object's name, material name and world-space patches."""
+        f = self.fields(value, where, _OBJECT_KEYS)
+        name = _string(f["name"], _key(where, "name")) if "name" in f else where
+        material_value = f.get("material", DEFAULT_MATERIAL.name)
+        material = self.material_ref(material_value, _key(where, "material"), materials)
+        matrix = None
+        if "transform" in f:
+            matrix = self.transform(f["transform"], _key(where, "transform"))
+        has_bpt, has_inline = "bpt" in f, "patches" in f
+        if has_bpt and has_inline:
+            raise _Invalid(where, 'has both "bpt" and "patches"; give exactly one')
+        if has_bpt:
+            patches = self.bpt_patches(f["bpt"], _key(where, "bpt"))
+        elif has_inline:
+            patches = _inline_patches(f["patches"], _key(where, "patches"))
+        else:
+            raise _Invalid(where, 'needs one of "bpt" (a .bpt file) or "patches" (inline control points)')
+        if matrix is not None:
+            patches = _apply_transform(matrix, patches)
+        return name, material, patches
+
+    @staticmethod
+    def material_ref(value: Any, where: str, materials: dict[str, Material]) -> str:
+        name = _string(value, where)
+        if name not in materials and name != DEFAULT_MATERIAL.name:
+            known = ", ".join(materials) or "none"
+            raise _Invalid(where, f"unknown material {name!r} (known: {known})")
+        return name
+
+    def transform(self, value: Any, where: str) -> np.ndarray:
+        f = self.fields(value, where, _TRANSFORM_KEYS)
+        if "matrix" in f:
+            others = [key for key in ("scale", "rotate", "translate") if key in f]
+            if others:
+                raise _Invalid(where, f'"matrix" cannot be combined with {", ".join(others)}')
+            return _affine_matrix(f["matrix"], _key(where, "matrix"))
+        scale = np.diag([*_scale_factors(f.get("scale", 1.0), _key(where, "scale")), 1.0])
+        rotate = np.eye(4)
+        if "rotate" in f:
+            rotate_where = _key(where, "rotate")
+            what = "4 numbers [angle_degrees, ax, ay, az]"
+            angle, *axis = _numbers(f["rotate"], rotate_where, 4, what=what)
+            unit_axis = _unit(axis)
+            if unit_axis is None:
+                raise _Invalid(rotate_where, "the rotation axis must be non-zero")
+            rotate[:3, :3] = _rotation(angle, unit_axis)
+        translate = np.eye(4)
+        translate[:3, 3] = _vec3(f.get("translate", (0.0, 0.0, 0.0)), _key(where, "translate"))
+        return translate @ rotate @ scale
+
+    def bpt_patches(self, value: Any, where: str) -> np.ndarray:
+        name = _string(value, where)
+        if not name:
+            raise _Invalid(where, "expected a file name, got an empty string")
+        bpt_path = os.path.join(self.base_dir, name)
+        try:
+            text = _read_text(bpt_path)
+        except OSError as e:
+            raise _Invalid(where, f"cannot read {bpt_path}: {_os_reason(e)}") from None
+        return _parse_bpt(text, bpt_path)  # its SceneErrors name the .bpt file
+
+
+def _default_lights(camera: Camera) -> tuple[Light, ...]:
+    headlight = _unit(np.subtract(camera.eye, camera.look_at))
+    assert headlight is not None  # the camera check guarantees eye != look_at
+    return (
+        Light(kind="ambient", intensity=_DEFAULT_AMBIENT_INTENSITY),
+        Light(kind="distant", to_light=tuple(float(c) for c in headlight)),
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# Files.
+
+
+def _os_reason(error: OSError) -> str:
+    # Like str(error) but without the file name, which the message already starts with.
+    if error.errno is not None and error.strerror:
+        return f"[Errno {error.errno}] {error.strerror}"
+    return str(error)
+
+
+def _read_text(path: str) -> str:
+    # Undecodable bytes become U+FFFD, so a binary file fails as "expected a number" with a line.
+    return Path(path).read_bytes().decode("utf-8", errors="replace")
+
+
+def load_scene(path: str | os.PathLike) -> Scene:
+    """Read and validate a JSON scene file; relative file names inside resolve against its folder."""
+    label = os.fsdecode(path)
+    try:
+        text = Path(label).read_text(encoding="utf-8-sig")
+    except OSError as e:
+        raise SceneError(f"{label}: cannot read: {_os_reason(e)}") from None
+    except UnicodeDecodeError as e:
+        raise SceneError(f"{label}: cannot read: not UTF-8 text (bad byte at offset {e.start})") from None
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise SceneError(f"{label}:{e.lineno}:{e.colno}: invalid JSON: {e.msg}") from None
+    except RecursionError:
+        raise SceneError(f"{label}: invalid JSON: nested too deeply") from None
+    return scene_from_dict(data, path=label, base_dir=os.path.dirname(label))
+
+
+def scene_from_dict(d: dict, path: str | None = None, base_dir: str | None = None) -> Scene:
+    """Validate a scene given as parsed JSON.
+
+    `path` only names the scene in messages (``"<scene>"`` when None). Relative ``bpt`` names
+    resolve against `base_dir`, which defaults to the folder of `path`, else the working directory.
+    """
+    label = os.fsdecode(path) if path is not None else DICT_LABEL
+    if base_dir is None:
+        base_dir = os.path.dirname(label) if path is not None else ""
+    reader = _SceneReader(label, os.fsdecode(base_dir))
+    try:
+        return reader.read(d, label if path is not None else None)
+    except _Invalid as e:
+        raise SceneError(_message(label, e.where, e.reason)) from None
+
+
+def load_bpt(path: str | os.PathLike) -> np.ndarray:
+    """Read a Newell .bpt file as a (P, 4, 4, 3) float64 array of control points."""
+    label = os.fsdecode(path)
+    try:
+        text = _read_text(label)
+    except OSError as e:
+        raise SceneError(f"{label}: cannot read: {_os_reason(e)}") from None
+    return _parse_bpt(text, label)
+
+
+def _bpt_int(token: str) -> int | None:
+    return int(token) if _INTEGER_TOKEN.fullmatch(token) else None
+
+
+_INTEGER_TOKEN = re.compile(r"[+-]?[0-9]+")
+
+
+def _bpt_float(token: str) -> float | None:
+    if "_" in token:  # float() accepts "1_000"; the format does not
+        return None
+    try:
+        return float(token)
+    except ValueError:
+        return None
+
+
+def _parse_bpt(text: str, label: str) -> np.ndarray:
+    lines = [(number, line.split()) for number, line in enumerate(text.splitlines(), 1)]
+    lines = [(number, tokens) for number, tokens in lines if tokens]
+
+    def error(line_number: int, reason: str) -> SceneError:
+        return SceneError(f"{label}:{line_number}: {reason}")
+
+    def shown(tokens: list[str]) -> str:
+        return _describe(" ".join(tokens))
+
+    if not lines:
+        raise SceneError(f"{label}: empty file: expected the patch count")
+    number, tokens = lines[0]
+    count = _bpt_int(tokens[0]) if len(tokens) == 1 else None
+    if count is None or count < 0:
+        raise error(number, f"expected the patch count (one integer >= 0), got {shown(tokens)}")
+
+    out = np.empty((count, 4, 4, 3), dtype=np.float64)
+    position = 1  # index into `lines` of the next line to read
+    for patch in range(count):
+        if position == len(lines):
+            raise SceneError(f"{label}: the patch count is {count}, but the file holds {patch} patches")
+        number, tokens = lines[position]
+        position += 1
+        degrees = [_bpt_int(t) for t in tokens]
+        if len(degrees) != 2 or None in degrees:
+            raise error(number, f'expected the degree line "3 3" of patch {patch}, got {shown(tokens)}')
+        if degrees != [3, 3]:
+            raise error(number, f"only bicubic patches (3 3) are supported, got {degrees[0]} {degrees[1]}")
+        for k in range(16):
+            if position == len(lines):
+                raise SceneError(f"{label}: unexpected end of file: patch {patch} needs 16 points, got {k}")
+            number, tokens = lines[position]
+            position += 1
+            if len(tokens) != 3:
+                raise error(number, f"expected 3 numbers, got {len(tokens)}")
+            xyz = [_bpt_float(t) for t in tokens]
+            for token, value in zip(tokens, xyz):
+                if value is None:
+                    raise error(number, f"expected a number, got {_describe(token)}")
+            if not all(math.isfinite(v) for v in xyz):  # type: ignore[arg-type]
+                raise SceneError(f"{label}: patch {patch}: control point {k} is not finite")
+            out[patch, k // 4, k % 4] = xyz
+    if position < len(lines):
+        number, tokens = lines[position]
+        if len(tokens) == 2 and None not in (_bpt_int(t) for t in tokens):
+            raise error(number, f"the patch count is {count}, but more patches follow")
+        raise error(number, f"unexpected content after the last patch: {shown(tokens)}")
+    return out

@@ -1,0 +1,106 @@
+/* Bicubic Bezier math shared by every stage (thesis chapters 2-3). Pure functions, no globals.
+   A patch component is 16 floats, control point k = 4*i + j with i along u and j along v:
+   P(u, v) = sum_i sum_j B_i(u) B_j(v) C[4*i + j]. */
+#ifndef PATCHCL_BEZIER_H
+#define PATCHCL_BEZIER_H
+
+/* The 4x4 matrix (row-major) that maps the control points of a cubic on [0, 1] to those of its
+   restriction to [a, b]: its rows are the blossoms at (a,a,a), (a,a,b), (a,b,b), (b,b,b). */
+inline void restriction_matrix(float a, float b, float S[16])
+{
+    float sa = 1.0f - a, sb = 1.0f - b;
+    S[0]  = sa * sa * sa;  S[1]  = 3.0f * a * sa * sa;               S[2]  = 3.0f * a * a * sa;               S[3]  = a * a * a;
+    S[4]  = sa * sa * sb;  S[5]  = sa * sa * b + 2.0f * a * sa * sb; S[6]  = a * a * sb + 2.0f * a * sa * b;  S[7]  = a * a * b;
+    S[8]  = sa * sb * sb;  S[9]  = a * sb * sb + 2.0f * sa * sb * b; S[10] = sa * b * b + 2.0f * a * sb * b;  S[11] = a * b * b;
+    S[12] = sb * sb * sb;  S[13] = 3.0f * b * sb * sb;               S[14] = 3.0f * b * b * sb;               S[15] = b * b * b;
+}
+
+/* out = Su . C . Sv^T: the control points of one component of the subpatch. */
+inline void restrict_component(__global const float* c, const float Su[16], const float Sv[16], float out[16])
+{
+    float t[16];
+    for (int p = 0; p < 4; ++p)
+        for (int j = 0; j < 4; ++j)
+            t[4 * p + j] = Su[4 * p] * c[j] + Su[4 * p + 1] * c[4 + j] + Su[4 * p + 2] * c[8 + j] + Su[4 * p + 3] * c[12 + j];
+    for (int p = 0; p < 4; ++p)
+        for (int q = 0; q < 4; ++q)
+            out[4 * p + q] = t[4 * p] * Sv[4 * q] + t[4 * p + 1] * Sv[4 * q + 1] + t[4 * p + 2] * Sv[4 * q + 2] + t[4 * p + 3] * Sv[4 * q + 3];
+}
+
+/* The value at the parameter centre (1/2, 1/2): weights (1, 3, 3, 1)/8 in each direction. */
+inline float centre_value(const float c[16])
+{
+    const float b[4] = {1.0f, 3.0f, 3.0f, 1.0f};
+    float s = 0.0f;
+    for (int i = 0; i < 4; ++i)
+        s += b[i] * (c[4 * i] + 3.0f * c[4 * i + 1] + 3.0f * c[4 * i + 2] + c[4 * i + 3]);
+    return s * (1.0f / 64.0f);
+}
+
+inline void bernstein3(float t, float B[4])
+{
+    float s = 1.0f - t;
+    B[0] = s * s * s; B[1] = 3.0f * t * s * s; B[2] = 3.0f * t * t * s; B[3] = t * t * t;
+}
+
+inline void bernstein2(float t, float B[3])
+{
+    float s = 1.0f - t;
+    B[0] = s * s; B[1] = 2.0f * t * s; B[2] = t * t;
+}
+
+/* Position, first and second derivatives of a patch at (u, v). Derivatives come from the difference
+   nets (hodographs), so a collapsed edge (equal control points) gives an exactly zero derivative. */
+typedef struct {
+    float3 p, pu, pv, puu, puv, pvv;
+} patch_jet;
+
+inline patch_jet evaluate_jet(const float3 c[16], float u, float v)
+{
+    float Bu[4], Bv[4], Du[3], Dv[3];
+    bernstein3(u, Bu); bernstein3(v, Bv);
+    bernstein2(u, Du); bernstein2(v, Dv);
+    float Eu[2] = {1.0f - u, u}, Ev[2] = {1.0f - v, v};
+    patch_jet r;
+    r.p = r.pu = r.pv = r.puu = r.puv = r.pvv = (float3)(0.0f);
+    for (int i = 0; i < 4; ++i)
+        for (int j = 0; j < 4; ++j)
+            r.p += (Bu[i] * Bv[j]) * c[4 * i + j];
+    for (int i = 0; i < 3; ++i)
+        for (int j = 0; j < 4; ++j)
+            r.pu += (Du[i] * Bv[j]) * (c[4 * (i + 1) + j] - c[4 * i + j]);
+    for (int i = 0; i < 4; ++i)
+        for (int j = 0; j < 3; ++j)
+            r.pv += (Bu[i] * Dv[j]) * (c[4 * i + j + 1] - c[4 * i + j]);
+    for (int i = 0; i < 2; ++i)
+        for (int j = 0; j < 4; ++j)
+            r.puu += (Eu[i] * Bv[j]) * (c[4 * (i + 2) + j] - 2.0f * c[4 * (i + 1) + j] + c[4 * i + j]);
+    for (int i = 0; i < 4; ++i)
+        for (int j = 0; j < 2; ++j)
+            r.pvv += (Bu[i] * Ev[j]) * (c[4 * i + j + 2] - 2.0f * c[4 * i + j + 1] + c[4 * i + j]);
+    for (int i = 0; i < 3; ++i)
+        for (int j = 0; j < 3; ++j)
+            r.puv += (Du[i] * Dv[j]) * (c[4 * (i + 1) + j + 1] - c[4 * (i + 1) + j] - c[4 * i + j + 1] + c[4 * i + j]);
+    r.pu *= 3.0f; r.pv *= 3.0f; r.puu *= 6.0f; r.pvv *= 6.0f; r.puv *= 9.0f;
+    return r;
+}
+
+/* normalize(dP/du x dP/dv). Where it vanishes (a collapsed edge: the teapot's lid and bottom poles)
+   the normal is its limit from inside the patch: the first-order term of the cross product's
+   expansion, stepping from (u, v) towards the parameter centre. */
+inline float3 surface_normal(patch_jet j, float u, float v, const float3 c[16])
+{
+    float3 n = cross(j.pu, j.pv);
+    float scale = dot(j.pu, j.pu) * dot(j.pv, j.pv);
+    if (!(dot(n, n) > 1e-12f * scale) || scale == 0.0f) {
+        float su = u < 0.5f ? 1.0f : -1.0f, sv = v < 0.5f ? 1.0f : -1.0f;
+        n = su * (cross(j.puu, j.pv) + cross(j.pu, j.puv)) + sv * (cross(j.puv, j.pv) + cross(j.pu, j.pvv));
+    }
+    if (!(dot(n, n) > 0.0f))  /* a point-like patch: the normal of its corner diagonals, else +z */
+        n = cross(c[15] - c[0], c[12] - c[3]);
+    if (!(dot(n, n) > 0.0f))
+        n = (float3)(0.0f, 0.0f, 1.0f);
+    return normalize(n);
+}
+
+#endif

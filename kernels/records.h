@@ -1,0 +1,66 @@
+/* Records shared by every stage. Each struct has one numpy mirror in host/records.py; the host checks
+   the two layouts against each other (kernel layout_check in layout.cl) before the first render. */
+#ifndef PATCHCL_RECORDS_H
+#define PATCHCL_RECORDS_H
+
+/* A subpatch of patch `patch`: the parameter rectangle
+   [u0, u0+1] * 2^-lu  x  [v0, v0+1] * 2^-lv, kept as integers so deep subdivision stays exact.
+   levels packs lu (bits 0-7), lv (bits 8-15) and the number of eye splits so far (bits 16-23).
+   The z-buffer's per-sample record of the winning leaf is the same struct. */
+typedef struct {
+    uint patch;
+    uint u0;
+    uint v0;
+    uint levels;
+} work_item;
+
+#define LEVEL_U(l)    ((l) & 0xffu)
+#define LEVEL_V(l)    (((l) >> 8) & 0xffu)
+#define EYE_SPLITS(l) (((l) >> 16) & 0xffu)
+
+/* A patch in raster-homogeneous space: raster position (x/w, y/w) in sample units, depth w.
+   Control point k = 4*i + j, i along u, j along v. */
+typedef struct {
+    float x[16];
+    float y[16];
+    float w[16];
+} clip_patch;
+
+/* A patch in world orientation, translated so that the eye is at the origin. */
+typedef struct {
+    float x[16];
+    float y[16];
+    float z[16];
+} world_patch;
+
+/* What one chunk item did to the z-buffer: the sample it wrote (NO_SAMPLE if none) and the depth. */
+typedef struct {
+    uint sample;
+    uint depth_bits;
+} leaf_slot;
+
+#define NO_SAMPLE 0xffffffffu
+
+/* Phong material (see host/scene.py for the meaning of each field). */
+typedef struct {
+    float color[3];
+    float ka;
+    float kd;
+    float ks;
+    float specular_color[3];
+    float exponent;
+} material;
+
+/* What happened to each subpatch: one counter each in the statistics (host/records.py: STAT_NAMES). */
+#define CLS_LEAF        0   /* bound holds one sample: written */
+#define CLS_EMPTY       1   /* bound on screen but holds no sample point: dropped */
+#define CLS_OFFSCREEN   2   /* bound misses the image */
+#define CLS_BEHIND      3   /* wholly behind the near plane */
+#define CLS_SPLIT       4   /* split in two along the larger screen extent */
+#define CLS_EYE_SPLIT   5   /* straddles the near plane: split without a screen bound */
+#define CLS_EYE_DISCARD 6   /* still straddles after MAX_EYE_SPLITS eye splits: discarded */
+#define CLS_DEPTH_LIMIT 7   /* holds several samples at MAX_LEVEL in both directions: discarded */
+#define CLS_OVERFLOW    8   /* children that did not fit the pool (the host prevents this) */
+#define NSTATS          9
+
+#endif

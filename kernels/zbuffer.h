@@ -1,0 +1,56 @@
+/* The z-buffer (thesis chapter 5): one 64-bit key per sample,
+       key = (float depth bits << 32) | payload,
+   so that one atomic min keeps the nearest leaf, and equal depths are decided by the payload, a
+   hash of the leaf's identity: the frame is the same whatever order the leaves arrive in.
+   An empty sample holds ZBUF_EMPTY (above every key, since depths are finite and positive).
+
+   Compile-time constants:
+     ZBUF_ATOMIC64  0|1  1: one 64-bit atom_min per write (cl_khr_int64_extended_atomics).
+                         0: devices without it. 32-bit atomic_min on the depth word; a write that
+                         lowers the depth clears the payload word; then kernel payload_min takes the
+                         least payload among the leaves at that depth. Both leave the same keys
+                         (little-endian: the payload is word 2s, the depth word 2s+1). */
+#ifndef PATCHCL_ZBUFFER_H
+#define PATCHCL_ZBUFFER_H
+
+#if ZBUF_ATOMIC64
+#pragma OPENCL EXTENSION cl_khr_int64_base_atomics : enable
+#pragma OPENCL EXTENSION cl_khr_int64_extended_atomics : enable
+#endif
+
+#define ZBUF_EMPTY 0xffffffffffffffffUL
+
+inline ulong zkey(uint depth_bits, uint payload)
+{
+    return ((ulong)depth_bits << 32) | (ulong)payload;
+}
+
+inline void zbuffer_write(__global ulong* zbuf, uint s, uint depth_bits, uint payload)
+{
+#if ZBUF_ATOMIC64
+    atom_min(zbuf + s, zkey(depth_bits, payload));
+#else
+    __global uint* words = (__global uint*)zbuf;
+    uint old = atomic_min(words + 2 * s + 1, depth_bits);
+    if (old > depth_bits)
+        atomic_xchg(words + 2 * s, 0xffffffffu);
+#endif
+}
+
+/* A 32-bit hash of a subpatch's identity: the z-buffer payload that breaks depth ties, the same
+   whatever order the leaves arrive in. Mirrored by host/records.py: item_hash. */
+inline uint fmix32(uint h)
+{
+    h ^= h >> 16; h *= 0x85ebca6bu; h ^= h >> 13; h *= 0xc2b2ae35u; h ^= h >> 16;
+    return h;
+}
+
+inline uint item_hash(uint patch, uint u0, uint v0, uint levels)
+{
+    uint h = fmix32(levels ^ 0x9e3779b9u);
+    h = fmix32(h ^ (v0 * 0x85ebca77u));
+    h = fmix32(h ^ (u0 * 0xc2b2ae3du));
+    return fmix32(h ^ (patch * 0x27d4eb2fu));
+}
+
+#endif

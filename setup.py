@@ -1,0 +1,22 @@
+"""patchcl: an OpenCL renderer of bicubic patches by Catmull subdivision.
+
+The Python package `patchcl` lives in host/; the OpenCL sources in kernels/ ship inside it as the
+subpackage `patchcl.kernels` (found at run time through importlib.resources).
+"""
+from setuptools import setup
+
+setup(
+    name="patchcl",
+    version="0.1.0",
+    description="Catmull-subdivision renderer of bicubic patches in OpenCL",
+    long_description=open("README.md", encoding="utf-8").read(),
+    long_description_content_type="text/markdown",
+    license="MIT",
+    python_requires=">=3.10",
+    packages=["patchcl", "patchcl.kernels"],
+    package_dir={"patchcl": "host", "patchcl.kernels": "kernels"},
+    package_data={"patchcl.kernels": ["*.cl", "*.h"]},
+    install_requires=["numpy>=1.22", "pyopencl[pocl]>=2022.1", "OpenImageIO>=2.5"],
+    extras_require={"test": ["pytest>=7"]},
+    entry_points={"console_scripts": ["patchcl = patchcl.cli:main"]},
+)
