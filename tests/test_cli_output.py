@@ -1,0 +1,138 @@
+"""The command line, the image files it writes, and the README's commands (smoke tests)."""
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import OpenImageIO as oiio
+import pytest
+
+import patchcl
+from conftest import ROOT, TEAPOT, make_scene, flat_patch
+
+
+def run(*args, cwd=None):
+    return subprocess.run(list(args), capture_output=True, text=True, cwd=cwd, timeout=300)
+
+
+def readme_command(prefix):
+    """The command line of the README's set-up block that starts with `prefix`."""
+    text = (ROOT / "README.md").read_text(encoding="utf-8")
+    for line in text.splitlines():
+        for part in line.strip().split("&&"):
+            if part.strip().startswith(prefix):
+                return part.strip()
+    raise AssertionError(f"README has no command starting with {prefix!r}")
+
+
+def test_readme_render_command_writes_the_teapot(tmp_path):
+    cmd = readme_command("patchcl render")
+    args = cmd.split()
+    out = args[args.index("-o") + 1]
+    # Same command, run from the project root, with the output moved into tmp_path.
+    args[args.index("-o") + 1] = str(tmp_path / out)
+    p = run(*args, cwd=ROOT)
+    assert p.returncode == 0, p.stderr
+    img = oiio.ImageBuf(str(tmp_path / out))
+    spec = img.spec()
+    scene = patchcl.load_scene(TEAPOT)
+    assert (spec.width, spec.height) == (scene.width, scene.height)
+    alpha = img.get_pixels(oiio.FLOAT)[..., 3]
+    # The teapot covers about 24% of the frame at this camera (the peer renderer's coverage).
+    assert 0.2 < (alpha > 0).mean() < 0.28
+
+
+def test_python_dash_m_and_devices_list_pocl():
+    p = run(sys.executable, "-m", "patchcl", "devices")
+    assert p.returncode == 0 and "Portable Computing Language" in p.stdout and "(default)" in p.stdout
+
+
+def test_help_documents_every_option():
+    p = run(sys.executable, "-m", "patchcl", "render", "--help")
+    assert p.returncode == 0
+    for flag in ("--width", "--height", "--device", "--aov", "--budget-mib", "--work-group-size",
+                 "--zbuffer", "--max-level", "--max-eye-splits", "--two-sided", "--progress", "--stats", "-o"):
+        assert flag in p.stdout
+
+
+@pytest.mark.parametrize("scene_text, message", [
+    ('{"camera": {"eye": [0,-5,1], "look_at": [0,0,0]}, "objects": [{"bpt": "nope.bpt"}]}',
+     "objects[0].bpt: cannot read"),
+    ('{"camera": {"eye": [0,-5,1], "look_at": [0,0,0], "fov_y": "wide"}, "objects": []}',
+     'camera.fov_y: expected a number in (0, 180), got "wide"'),
+    ('{"camera": {"eye": [0,-5,1], "look_at": [0,0,0]}, "objects": [{"patches": [[[[0,0,0]]]]}], }',
+     "invalid JSON"),
+    ('{"camera": {"eye": [0,-5,1], "look_at": [0,0,0]}, "objects": [{"patches": '
+     '[[[[NaN,0,0],[0,1,0],[0,2,0],[0,3,0]],[[1,0,0],[1,1,0],[1,2,0],[1,3,0]],'
+     '[[2,0,0],[2,1,0],[2,2,0],[2,3,0]],[[3,0,0],[3,1,0],[3,2,0],[3,3,0]]]]}]}',
+     "objects[0].patches[0]: control point [0][0] is not finite"),
+])
+def test_scene_errors_are_one_line_without_traceback(tmp_path, scene_text, message):
+    path = tmp_path / "bad.json"
+    path.write_text(scene_text)
+    p = run("patchcl", "render", str(path), "-o", str(tmp_path / "x.png"))
+    assert p.returncode == 2
+    assert "Traceback" not in p.stderr
+    assert p.stderr.startswith(f"patchcl: error: {path}") and message in p.stderr
+    assert not (tmp_path / "x.png").exists()
+
+
+def test_unknown_key_warns_and_bad_flags_fail_cleanly(tmp_path):
+    path = tmp_path / "warn.json"
+    path.write_text('{"camera": {"eye": [0,-5,1], "look_at": [0,0,0], "colour": 1}, "objects": []}')
+    p = run("patchcl", "render", str(path), "-o", str(tmp_path / "x.png"), "--width", "8", "--height", "8")
+    assert p.returncode == 0 and "warning" in p.stderr and "camera.colour: unknown key" in p.stderr
+    for args, message in ((["-o", str(tmp_path / "x.bmp")], "unsupported image format"),
+                          (["-o", str(tmp_path / "no" / "x.png")], "does not exist"),
+                          (["-o", str(tmp_path / "x.png"), "--aov", "depthz"], "unknown output 'depthz'"),
+                          (["-o", str(tmp_path / "x.png"), "--budget-mib", "0.001"], "too small"),
+                          (["-o", str(tmp_path / "x.png"), "--device", "no-such-device"], "no platform or device")):
+        p = run("patchcl", "render", str(TEAPOT), *args)
+        assert p.returncode in (1, 2) and message in p.stderr and "Traceback" not in p.stderr, (args, p.stderr)
+
+
+def _small_render(aovs=("normal", "uv")):
+    corners = [(-1, -1, -4), (1, -1, -4), (-1, 1, -4), (1, 1, -4)]
+    scene = make_scene([flat_patch(corners)], width=24, height=16)
+    return patchcl.render(scene, patchcl.RenderOptions(aovs=aovs))
+
+
+def test_exr_holds_every_channel_exactly(tmp_path):
+    r = _small_render()
+    path = tmp_path / "f.exr"
+    patchcl.write_image(path, r)
+    buf = oiio.ImageBuf(str(path))
+    names = list(buf.spec().channelnames)
+    assert set(names) == {"R", "G", "B", "A", "Z", "N.x", "N.y", "N.z", "patch", "u", "v"}
+    px = buf.get_pixels(oiio.FLOAT)
+    ch = lambda n: px[..., names.index(n)]
+    np.testing.assert_array_equal(np.stack([ch("R"), ch("G"), ch("B")], -1), r.color)
+    np.testing.assert_array_equal(ch("Z"), r.z)
+    np.testing.assert_array_equal(ch("patch"), r.patch.astype(np.float32))
+    np.testing.assert_array_equal(np.stack([ch("N.x"), ch("N.y"), ch("N.z")], -1), r.normal)
+    np.testing.assert_array_equal(np.stack([ch("u"), ch("v")], -1), r.uv)
+    assert buf.spec().get_string_attribute("Software").startswith("patchcl")
+    assert len(buf.spec().getattribute("worldToCamera")) == 16
+
+
+def test_8bit_outputs_are_srgb_encoded(tmp_path):
+    r = _small_render(aovs=())
+    encode = lambda c: np.where(c <= 0.0031308, 12.92 * c, 1.055 * np.clip(c, 0, 1) ** (1 / 2.4) - 0.055)
+    for ext, channels in ((".png", 4), (".tif", 4), (".jpg", 3)):
+        path = tmp_path / f"f{ext}"
+        patchcl.write_image(path, r)
+        px = oiio.ImageBuf(str(path)).get_pixels(oiio.FLOAT)
+        assert px.shape == (16, 24, channels)
+        tol = 1.0 / 255 if ext != ".jpg" else 0.06   # JPEG is lossy
+        assert np.abs(px[..., :3] - encode(np.clip(r.color, 0, 1))).max() <= tol, ext
+    with pytest.raises(ValueError, match="was not rendered"):
+        patchcl.write_image(tmp_path / "f.exr", r, aovs=("normal",))
+
+
+def test_bench_tool_runs_headless():
+    p = run(sys.executable, str(ROOT / "tools" / "bench.py"), "--sizes", "32", "--runs", "1",
+            "--warmup", "0", "--reference-size", "16")
+    assert p.returncode == 0, p.stderr
+    assert re.search(r"\| 32 \| [0-9.]+ ", p.stdout) and "faster" in p.stdout

@@ -1,0 +1,219 @@
+"""Renders against analytic answers and against the float64 NumPy reference (host/reference.py).
+
+Tolerances, and why:
+- depth of a flat patch facing the camera: relative 1e-6 (float32 sums of 16 equal values);
+- colour against the NumPy shading of the same hit records: absolute 2e-4 (float32 arithmetic,
+  the Phong exponent 40 amplifies the relative error of R.V about 40 times);
+- teapot against the reference: coverage identical except boundary ties (a sample within float32
+  rounding of a leaf's bound, so float32 and float64 decide differently): at most 0.2% of the
+  covered pixels, each next to a silhouette; depth p99 relative 1e-6 (float32 rounding), max 2e-2
+  (a pixel whose leaf differs after such a tie, bounded by the depth change across one pixel).
+"""
+import numpy as np
+import pytest
+
+import patchcl
+from patchcl import reference
+from conftest import flat_patch, make_scene
+
+
+def _render(scene, **kw):
+    return patchcl.render(scene, patchcl.RenderOptions(**kw))
+
+
+def _flat_facing(x0, x1, y0, y1, depth, size=64):
+    """World corners of a patch at distance `depth` whose image is the raster box [x0,x1]x[y0,y1]
+    (camera at the origin looking down -Z, fov_y 90, so f = size / 2)."""
+    f = size / 2.0
+    wx = lambda rx: (rx - size / 2.0) * depth / f
+    wy = lambda ry: (size / 2.0 - ry) * depth / f
+    return flat_patch([(wx(x0), wy(y0), -depth), (wx(x1), wy(y0), -depth),
+                       (wx(x0), wy(y1), -depth), (wx(x1), wy(y1), -depth)])
+
+
+def test_flat_patch_covers_analytic_pixels_with_analytic_depth_and_colour():
+    scene = make_scene([_flat_facing(10.25, 50.75, 8.25, 40.75, 5.0)])
+    r = _render(scene, aovs=("normal", "uv"))
+    want = np.zeros((64, 64), dtype=bool)
+    want[8:41, 10:51] = True           # pixel centres j + 0.5 in [8.25, 40.75], i + 0.5 in [10.25, 50.75]
+    assert np.array_equal(r.alpha == 1, want)
+    assert np.array_equal(np.isfinite(r.z), want)
+    np.testing.assert_allclose(r.z[want], 5.0, rtol=1e-6)
+    assert np.all(np.isinf(r.z[~want]))
+    # u runs along x, v along y here; the normal du x dv = x x (-y) = -z, unflipped.
+    np.testing.assert_allclose(r.normal[want], np.broadcast_to([0, 0, -1], (want.sum(), 3)), atol=1e-6)
+    i, j = np.meshgrid(np.arange(64) + 0.5, np.arange(64) + 0.5)
+    u_true, v_true = (i - 10.25) / 40.5, (j - 8.25) / 32.5
+    assert np.abs(r.uv[..., 0][want] - u_true[want]).max() <= 1 / 40.5  # within one pixel of parameter
+    assert np.abs(r.uv[..., 1][want] - v_true[want]).max() <= 1 / 32.5
+    assert np.all(r.patch[want] == 0) and np.all(r.patch[~want] == -1)
+    # ambient 0.25 + diffuse with N.L = 1 (two-sided), no specular: colour = 1.25 * base
+    np.testing.assert_allclose(r.color[want], np.broadcast_to(1.25 * np.array([0.5, 0.6, 0.7]), (want.sum(), 3)),
+                               rtol=1e-6)
+    assert np.all(r.color[~want] == 0) and np.all(r.alpha[~want] == 0)
+
+
+@pytest.mark.parametrize("order", [(0, 1), (1, 0)])
+def test_nearer_patch_wins_in_either_order(order):
+    near = _flat_facing(4.25, 40.75, 4.25, 40.75, 3.0)
+    far = _flat_facing(20.25, 60.75, 20.25, 60.75, 6.0)
+    patches = [near, far]
+    scene = make_scene([patches[k] for k in order])
+    r = _render(scene, aovs=("uv",))
+    near_index = order.index(0)
+    overlap = np.zeros((64, 64), dtype=bool)
+    overlap[20:41, 20:41] = True
+    assert np.all(r.patch[overlap] == near_index)
+    np.testing.assert_allclose(r.z[overlap], 3.0, rtol=1e-6)
+    only_far = np.zeros((64, 64), dtype=bool)
+    only_far[41:61, 20:61] = True
+    np.testing.assert_allclose(r.z[only_far], 6.0, rtol=1e-6)
+
+
+def _convex_hull(points):
+    """Andrew's monotone chain; counter-clockwise vertices of the 2-D hull."""
+    pts = sorted(map(tuple, points))
+    cross = lambda o, a, b: (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
+    lower, upper = [], []
+    for p in pts:
+        while len(lower) >= 2 and cross(lower[-2], lower[-1], p) <= 0:
+            lower.pop()
+        lower.append(p)
+    for p in reversed(pts):
+        while len(upper) >= 2 and cross(upper[-2], upper[-1], p) <= 0:
+            upper.pop()
+        upper.append(p)
+    return np.array(lower[:-1] + upper[:-1])
+
+
+def _signed_distance_inside(hull, x, y):
+    """Distance of points inside a convex CCW polygon to its boundary (negative outside)."""
+    d = np.full(x.shape, np.inf)
+    for a, b in zip(hull, np.roll(hull, -1, axis=0)):
+        e = b - a
+        d = np.minimum(d, ((x - a[0]) * e[1] - (y - a[1]) * e[0]) / -np.hypot(*e))
+    return d
+
+
+def test_closed_cube_seen_from_a_corner_has_no_holes():
+    c = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], dtype=np.float64)
+    faces = [(0, 4, 1, 5), (2, 3, 6, 7), (0, 1, 2, 3), (4, 6, 5, 7), (0, 2, 4, 6), (1, 5, 3, 7)]
+    patches = [flat_patch([c[a], c[b], c[d], c[e]]) for a, b, d, e in faces]
+    size = 96
+    scene = make_scene(patches, width=size, height=size, eye=(4.0, 3.1, 2.3), look_at=(0, 0, 0),
+                       up=(0, 0, 1), fov_y=40.0)
+    r = _render(scene)
+    view = r.view
+    xyw = np.c_[c, np.ones(8)] @ view.raster_from_world.T
+    hull = _convex_hull(xyw[:, :2] / xyw[:, 2:])
+    i, j = np.meshgrid(np.arange(size) + 0.5, np.arange(size) + 0.5)
+    d = _signed_distance_inside(hull, i, j)
+    covered = r.alpha == 1
+    assert covered[d > 1.0].all(), "background inside the cube's silhouette"
+    assert not covered[d < -1.5].any(), "cube drawn more than 1.5 px outside its silhouette"
+
+
+def test_teapot_matches_float64_reference(teapot):
+    size = 128
+    ref = reference.subdivide(teapot, size, size)
+    r = _render(teapot, width=size, height=size, aovs=("uv", "normal"))
+    dev_cov, ref_cov = r.alpha == 1, ref.covered
+    mismatch = dev_cov ^ ref_cov
+    assert mismatch.sum() <= 0.002 * ref_cov.sum()
+    background = np.pad(~ref_cov, 1, constant_values=True)
+    next_to_silhouette = (background[:-2, 1:-1] | background[2:, 1:-1] | background[1:-1, :-2]
+                          | background[1:-1, 2:] | ~ref_cov)
+    assert next_to_silhouette[mismatch].all()
+    both = dev_cov & ref_cov
+    rel = np.abs(r.z[both] - ref.depth[both]) / ref.depth[both]
+    assert np.percentile(rel, 99) <= 1e-6
+    assert rel.max() <= 2e-2
+    same_leaf = (r.patch == ref.patch) & (np.abs(r.uv - ref.uv()).max(-1) <= 1e-6)
+    assert same_leaf[both].mean() >= 0.995
+    # The subdivision statistics agree with the reference up to the same ties.
+    assert abs(r.stats.counts["leaves"] - ref.counts["leaves"]) <= 0.002 * ref.counts["leaves"]
+    assert sum(r.stats.items_per_level) == sum(r.stats.counts[k] for k in
+                                               ("leaves", "empty", "offscreen", "behind_eye", "splits",
+                                                "eye_splits", "eye_discards", "depth_limit"))
+
+
+def test_shading_matches_numpy_at_the_same_hits(teapot):
+    r = _render(teapot, width=96, height=96, aovs=("uv", "normal"))
+    hit = r.alpha == 1
+    color, normal = reference.shade(teapot, r.patch[hit], r.uv[hit][:, 0].astype(np.float64),
+                                    r.uv[hit][:, 1].astype(np.float64))
+    np.testing.assert_allclose(r.color[hit], color, atol=2e-4)
+    cosine = (r.normal[hit] * normal).sum(-1)
+    assert cosine.min() >= np.cos(1e-3)
+
+
+def test_teapot_normals_finite_and_right_at_the_poles(teapot):
+    r = _render(teapot, width=160, height=160, aovs=("uv", "normal"))
+    hit = r.alpha == 1
+    assert np.isfinite(r.color).all() and np.isfinite(r.normal).all() and np.isfinite(r.z[hit]).all()
+    assert np.allclose(np.linalg.norm(r.normal[hit], axis=-1), 1.0, atol=1e-5)
+    # The lid's pole is the collapsed edge u = 0 of patches 20..23 (a row of equal control points).
+    pole = np.ptp(teapot.patches[:, 0], axis=1).max(-1) == 0
+    assert pole.sum() >= 4
+    ids = np.flatnonzero(pole)
+    near_pole = hit & np.isin(r.patch, ids) & (r.uv[..., 0] < 0.05)
+    assert near_pole.sum() > 0
+    # Near the pole the surface is horizontal: the normal is +-z (within the angle the leaf allows).
+    assert np.abs(r.normal[near_pole][:, 2]).min() >= np.cos(np.radians(15))
+
+
+def test_collapsed_edge_normal_is_the_limit_from_inside():
+    # A cone-like patch: row u = 0 collapsed to the apex.
+    apex = np.array([0.0, 0.0, 1.0])
+    ring = lambda t: np.array([np.cos(t), np.sin(t), 0.0])
+    p = np.empty((4, 4, 3))
+    for j in range(4):
+        rim = ring(j * 0.5)
+        for i in range(4):
+            p[i, j] = apex + (rim - apex) * i / 3.0
+    v = np.array([0.3, 0.5, 0.8])
+    at_pole, _ = reference.surface_normal(np.repeat(p[None], 3, 0), np.zeros(3), v)
+    inside, _ = reference.surface_normal(np.repeat(p[None], 3, 0), np.full(3, 1e-7), v)
+    assert np.isfinite(at_pole).all()
+    assert ((at_pole * inside).sum(-1) > np.cos(1e-5)).all()
+
+
+def test_bit_identical_across_runs_work_group_sizes_and_zbuffer_modes(teapot):
+    def frame(**kw):
+        r = _render(teapot, width=96, height=80, aovs=("uv", "normal"), **kw)
+        return [r.color, r.alpha, r.z, r.normal, r.patch, r.uv]
+
+    base = frame()
+    for kw in ({}, {}, {"work_group_size": 32}, {"work_group_size": 128}, {"zbuffer": "two-pass"}):
+        for a, b in zip(base, frame(**kw)):
+            assert a.tobytes() == b.tobytes(), kw
+
+
+def test_tiny_budget_gives_the_identical_image(teapot):
+    big = _render(teapot, width=200, height=200, aovs=("uv",))
+    small = _render(teapot, width=200, height=200, aovs=("uv",), budget_mib=0.08)
+    assert small.stats.chunks > 3 * len(small.stats.items_per_level)
+    assert small.stats.peak_worklist_bytes <= small.stats.budget_bytes
+    for a, b in ((big.color, small.color), (big.z, small.z), (big.patch, small.patch), (big.uv, small.uv)):
+        assert a.tobytes() == b.tobytes()
+
+
+def test_statistics_count_what_happened():
+    # One patch in front, one wholly behind the eye, one off screen, one straddling the near plane.
+    scene = make_scene([_flat_facing(10.25, 30.75, 10.25, 30.75, 5.0),
+                        _flat_facing(10.25, 30.75, 10.25, 30.75, 5.0) * [1, 1, -1],
+                        _flat_facing(100.25, 130.75, 10.25, 30.75, 5.0),
+                        flat_patch([(-1, -1, 1), (1, -1, 1), (-1, 1, -3), (1, 1, -3)])],
+                       near=0.5)
+    r = _render(scene, width=64, height=64)
+    c = r.stats.counts
+    assert c["behind_eye"] >= 1 and c["offscreen"] >= 1 and c["eye_splits"] >= 1
+    assert c["leaves"] >= 21 * 21 and r.stats.covered_pixels >= 21 * 21
+    assert r.stats.items_per_level[0] == 4
+
+
+def test_empty_scene_renders_background():
+    scene = make_scene([])
+    r = _render(scene, width=8, height=4)
+    assert r.color.shape == (4, 8, 3) and np.all(r.alpha == 0) and np.all(np.isinf(r.z))
+    assert r.stats.leaves == 0
