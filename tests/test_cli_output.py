@@ -136,3 +136,15 @@ def test_bench_tool_runs_headless():
             "--warmup", "0", "--reference-size", "16")
     assert p.returncode == 0, p.stderr
     assert re.search(r"\| 32 \| [0-9.]+ ", p.stdout) and "faster" in p.stdout
+
+
+def test_pyopencl_ctx_picks_the_device_and_bad_values_are_named(tmp_path):
+    env = dict(os.environ, PYOPENCL_CTX="0:0")
+    out = tmp_path / "x.png"
+    p = subprocess.run(["patchcl", "render", str(TEAPOT), "-o", str(out), "--width", "16", "--height", "16"],
+                       capture_output=True, text=True, env=env, timeout=300)
+    assert p.returncode == 0 and out.exists(), p.stderr
+    env["PYOPENCL_CTX"] = "7:3"
+    p = subprocess.run(["patchcl", "render", str(TEAPOT), "-o", str(out)], capture_output=True, text=True,
+                       env=env, timeout=300)
+    assert p.returncode == 1 and "PYOPENCL_CTX '7:3': no device 7:3" in p.stderr

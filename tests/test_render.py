@@ -217,3 +217,46 @@ def test_empty_scene_renders_background():
     r = _render(scene, width=8, height=4)
     assert r.color.shape == (4, 8, 3) and np.all(r.alpha == 0) and np.all(np.isinf(r.z))
     assert r.stats.leaves == 0
+
+
+def test_point_and_distant_lights_with_specular_match_numpy(teapot):
+    import dataclasses
+    from patchcl.scene import Light
+    lights = (Light(kind="ambient", color=(0.2, 0.3, 0.4), intensity=0.5),
+              Light(kind="distant", color=(1.0, 0.9, 0.8), intensity=0.7, to_light=(0.0, -0.6, 0.8)),
+              Light(kind="point", color=(0.5, 1.0, 0.5), intensity=40.0, position=(2.0, -5.0, 6.0)),
+              Light(kind="point", color=(1.0, 0.2, 0.2), intensity=20.0, position=(-4.0, -3.0, 1.0)))
+    scene = dataclasses.replace(teapot, lights=lights)
+    r = _render(scene, width=80, height=80, aovs=("uv",))
+    assert r.stats.defines["N_POINT"] == 2 and r.stats.defines["N_DISTANT"] == 1
+    assert r.stats.defines["HAS_SPECULAR"]
+    hit = r.alpha == 1
+    color, _ = reference.shade(scene, r.patch[hit], r.uv[hit][:, 0].astype(np.float64),
+                               r.uv[hit][:, 1].astype(np.float64))
+    np.testing.assert_allclose(r.color[hit], color, atol=2e-4)
+
+
+def test_one_sided_shading_leaves_back_faces_dark():
+    # The patch's normal (-z) points away from the camera: lit only when shading is two-sided.
+    patch = _flat_facing(10.25, 50.75, 8.25, 40.75, 5.0)
+    scene = make_scene([patch], lights=[{"type": "ambient", "intensity": 0.25},
+                                        {"type": "distant", "to_light": [0, 0, 1]}])
+    two = _render(scene)
+    one = _render(scene, two_sided=False)
+    hit = two.alpha == 1
+    base = np.array([0.5, 0.6, 0.7])
+    np.testing.assert_allclose(two.color[hit], np.broadcast_to(1.25 * base, (hit.sum(), 3)), rtol=1e-6)
+    np.testing.assert_allclose(one.color[hit], np.broadcast_to(0.25 * base, (hit.sum(), 3)), rtol=1e-6)
+    assert one.stats.defines["TWO_SIDED"] is False and not one.stats.defines["HAS_SPECULAR"]
+
+
+@pytest.mark.slow
+def test_4096_teapot_renders_inside_the_default_budget(teapot):
+    big = _render(teapot, width=4096, height=4096)
+    small = _render(teapot, width=512, height=512)
+    assert big.stats.peak_worklist_bytes <= big.stats.budget_bytes == 256 * 2**20
+    assert big.stats.chunks > len(big.stats.items_per_level)   # it had to work in chunks
+    # Coverage scales with the pixel count (up to the silhouette band).
+    ratio = big.alpha.mean() / small.alpha.mean()
+    assert abs(ratio - 1.0) < 0.01
+    assert big.stats.counts["depth_limit"] == 0 and np.isfinite(big.color).all()
