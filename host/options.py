@@ -25,7 +25,7 @@ class RenderOptions:
                                 "depth min, then payload), auto (atomic64 where the device has it)",
                         type=str, choices=ZBUFFER_MODES)
     max_level: int = _opt(30, "most halvings of a patch's parameter range in u and in v (1..30)", type=int)
-    max_eye_splits: int = _opt(16, "most splits of a subpatch straddling the near plane before it "
+    max_eye_splits: int = _opt(24, "most splits of a subpatch straddling the near plane before it "
                                    "is discarded (and counted)", type=int)
     two_sided: bool = _opt(True, "shade both sides of a surface (turn the normal to the viewer)")
     progress: bool = _opt(False, "print progress of the subdivision to stderr")

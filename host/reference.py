@@ -30,6 +30,22 @@ def clip_points(patches, view):
     return rel @ view.camera_from_world[:3, :3].T @ view.raster_from_camera[:, :3].T
 
 
+def _front_bound(X, Y, W, near):
+    """Box of the part of each hull in front of the near plane: the projected control points in
+    front and the crossings of W = near by the segments to the points behind (bound_split.cl)."""
+    front = W > near
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x, y = X / W, Y / W
+        t = (W[:, :, None] - near) / (W[:, :, None] - W[:, None, :])
+        xc = (X[:, :, None] + t * (X[:, None, :] - X[:, :, None])) / near
+        yc = (Y[:, :, None] + t * (Y[:, None, :] - Y[:, :, None])) / near
+    pair = (front[:, :, None] & ~front[:, None, :]).reshape(len(X), -1)
+    lo = lambda a, m: np.where(m, a.reshape(len(X), -1), np.inf).min(1)
+    hi = lambda a, m: np.where(m, a.reshape(len(X), -1), -np.inf).max(1)
+    return (np.minimum(lo(x, front), lo(xc, pair)), np.maximum(hi(x, front), hi(xc, pair)),
+            np.minimum(lo(y, front), lo(yc, pair)), np.maximum(hi(y, front), hi(yc, pair)))
+
+
 @dataclass
 class ReferenceFrame:
     depth: np.ndarray     # (H, W) float64, +inf where empty
@@ -50,7 +66,7 @@ class ReferenceFrame:
         return np.stack([(self.u0 + 0.5) * 2.0**-lu, (self.v0 + 0.5) * 2.0**-lv], -1)
 
 
-def subdivide(scene, width, height, max_level=30, max_eye_splits=16):
+def subdivide(scene, width, height, max_level=30, max_eye_splits=24):
     """Catmull subdivision of the scene into a z-buffer (kernels/bound_split.cl + sample.cl)."""
     view = make_view(scene.camera, width, height)
     clip = clip_points(scene.patches, view)
@@ -72,33 +88,34 @@ def subdivide(scene, width, height, max_level=30, max_eye_splits=16):
 
         behind = ~(W.max(1) > near)
         straddle = ~behind & ~(W.min(1) > near)
-        side_out = ((X < 0).all(1) | (X > width * W).all(1) | (Y < 0).all(1) | (Y > height * W).all(1))
         cls[behind] = 3
-        cls[straddle & side_out] = 2
-        eye_cases = straddle & ~side_out
-        eye_u = np.where(lu <= lv, lu < max_level, lv >= max_level)
-        discard = (eye >= max_eye_splits) | ((lu >= max_level) & (lv >= max_level))
-        cls[eye_cases & discard] = 6
-        cls[eye_cases & ~discard] = 5
-        along_u[eye_cases] = eye_u[eye_cases]
-
-        front = cls == -1
         with np.errstate(divide="ignore", invalid="ignore"):
             x, y = X / W, Y / W
-        xmin, xmax = x.min(1), x.max(1)
-        ymin, ymax = y.min(1), y.max(1)
-        off = front & ((xmax < 0) | (ymax < 0) | (xmin > width) | (ymin > height))
+        xmin, xmax, ymin, ymax = x.min(1), x.max(1), y.min(1), y.max(1)
+        if straddle.any():
+            k = np.flatnonzero(straddle)
+            xmin[k], xmax[k], ymin[k], ymax[k] = _front_bound(X[k], Y[k], W[k], near)
+        todo = cls == -1
+        off = todo & ((xmax < 0) | (ymax < 0) | (xmin > width) | (ymin > height))
         cls[off] = 2
-        front &= ~off
+        todo &= ~off
         i0 = np.maximum(np.ceil(np.maximum(xmin - 0.5, -1.0)), 0)
         i1 = np.minimum(np.floor(np.minimum(xmax - 0.5, width)), width - 1)
         j0 = np.maximum(np.ceil(np.maximum(ymin - 0.5, -1.0)), 0)
         j1 = np.minimum(np.floor(np.minimum(ymax - 0.5, height)), height - 1)
         ni, nj = np.maximum(i1 - i0 + 1, 0), np.maximum(j1 - j0 + 1, 0)
-        cls[front & ((ni == 0) | (nj == 0))] = 1
-        leaf = front & (ni == 1) & (nj == 1)
+        cls[todo & ((ni == 0) | (nj == 0))] = 1
+        todo &= cls == -1
+        eye_cases = todo & straddle
+        eye_u = np.where(lu <= lv, lu < max_level, lv >= max_level)
+        discard = (eye >= max_eye_splits) | ((lu >= max_level) & (lv >= max_level))
+        cls[eye_cases & discard] = 6
+        cls[eye_cases & ~discard] = 5
+        along_u[eye_cases] = eye_u[eye_cases]
+        todo &= ~straddle
+        leaf = todo & (ni == 1) & (nj == 1)
         cls[leaf] = 0
-        split = front & (cls == -1)
+        split = todo & ~leaf
 
         xr, yr = x.reshape(-1, 4, 4), y.reshape(-1, 4, 4)
         eu = (np.abs(np.diff(xr, axis=1)) + np.abs(np.diff(yr, axis=1))).sum(1).max(1)

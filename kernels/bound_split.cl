@@ -10,22 +10,11 @@
 
    The bound: with every control point in front of the near plane (w > near) the patch lies in the
    convex hull of its projected control points, so their box holds the subpatch's screen image.
+   A subpatch straddling the near plane is bounded by the part of its hull in front of the plane.
    Samples sit at (i + 0.5, j + 0.5) in sample units; a box that holds one sample point makes a leaf. */
 #include "records.h"
 #include "bezier.h"
 #include "zbuffer.h"
-
-/* Every control point outside one side of the viewing frustum (X < 0, X > ws W, Y < 0, Y > hs W):
-   the convex hull misses the frustum, whatever the signs of W. */
-inline int outside_side_plane(const float X[16], const float Y[16], const float W[16], float ws, float hs)
-{
-    int left = 1, right = 1, top = 1, bottom = 1;
-    for (int k = 0; k < 16; ++k) {
-        left &= X[k] < 0.0f;        right &= X[k] > ws * W[k];
-        top &= Y[k] < 0.0f;         bottom &= Y[k] > hs * W[k];
-    }
-    return left | right | top | bottom;
-}
 
 /* Screen extent along u and along v: the longest row of the projected control net in each direction. */
 inline int split_along_u(const float x[16], const float y[16])
@@ -68,23 +57,32 @@ inline int classify(__global const clip_patch* patch, work_item it, uint ws, uin
     for (int k = 1; k < 16; ++k) { wmin = fmin(wmin, W[k]); wmax = fmax(wmax, W[k]); }
     if (!(wmax > near))
         return CLS_BEHIND;
-    if (!(wmin > near)) {
-        /* Straddles the near plane: no screen bound exists, so split (chapter 4's eye split). */
-        if (outside_side_plane(X, Y, W, (float)ws, (float)hs))
-            return CLS_OFFSCREEN;
-        *along_u = lu <= lv ? lu < MAX_LEVEL : lv >= MAX_LEVEL;
-        if (EYE_SPLITS(it.levels) >= MAX_EYE_SPLITS || (lu >= MAX_LEVEL && lv >= MAX_LEVEL))
-            return CLS_EYE_DISCARD;
-        return CLS_EYE_SPLIT;
-    }
-
+    int straddles = !(wmin > near);
     float x[16], y[16];
     float xmin = INFINITY, xmax = -INFINITY, ymin = INFINITY, ymax = -INFINITY;
-    for (int k = 0; k < 16; ++k) {
-        x[k] = X[k] / W[k];
-        y[k] = Y[k] / W[k];
-        xmin = fmin(xmin, x[k]); xmax = fmax(xmax, x[k]);
-        ymin = fmin(ymin, y[k]); ymax = fmax(ymax, y[k]);
+    if (straddles) {
+        /* Straddles the near plane (chapter 4's eye split): bound only the part in front of it,
+           the convex hull cut by W = near, whose corners are the control points in front and the
+           crossings of the near plane by the segments between points on either side. */
+        for (int k = 0; k < 16; ++k) {
+            if (!(W[k] > near)) continue;
+            xmin = fmin(xmin, X[k] / W[k]); xmax = fmax(xmax, X[k] / W[k]);
+            ymin = fmin(ymin, Y[k] / W[k]); ymax = fmax(ymax, Y[k] / W[k]);
+            for (int l = 0; l < 16; ++l) {
+                if (W[l] > near) continue;
+                float t = (W[k] - near) / (W[k] - W[l]);
+                float xc = (X[k] + t * (X[l] - X[k])) / near, yc = (Y[k] + t * (Y[l] - Y[k])) / near;
+                xmin = fmin(xmin, xc); xmax = fmax(xmax, xc);
+                ymin = fmin(ymin, yc); ymax = fmax(ymax, yc);
+            }
+        }
+    } else {
+        for (int k = 0; k < 16; ++k) {
+            x[k] = X[k] / W[k];
+            y[k] = Y[k] / W[k];
+            xmin = fmin(xmin, x[k]); xmax = fmax(xmax, x[k]);
+            ymin = fmin(ymin, y[k]); ymax = fmax(ymax, y[k]);
+        }
     }
     if (xmax < 0.0f || ymax < 0.0f || xmin > (float)ws || ymin > (float)hs)
         return CLS_OFFSCREEN;
@@ -93,6 +91,13 @@ inline int classify(__global const clip_patch* patch, work_item it, uint ws, uin
     int nj = samples_in(ymin, ymax, hs, &j0);
     if (ni == 0 || nj == 0)
         return CLS_EMPTY;
+    if (straddles) {
+        /* Its visible part may hold samples, but the leaf's depth would not be in front: split. */
+        *along_u = lu <= lv ? lu < MAX_LEVEL : lv >= MAX_LEVEL;
+        if (EYE_SPLITS(it.levels) >= MAX_EYE_SPLITS || (lu >= MAX_LEVEL && lv >= MAX_LEVEL))
+            return CLS_EYE_DISCARD;
+        return CLS_EYE_SPLIT;
+    }
     if (ni == 1 && nj == 1) {
         slot->sample = (uint)j0 * ws + (uint)i0;
         slot->depth_bits = as_uint(centre_value(W));

@@ -260,3 +260,21 @@ def test_4096_teapot_renders_inside_the_default_budget(teapot):
     ratio = big.alpha.mean() / small.alpha.mean()
     assert abs(ratio - 1.0) < 0.01
     assert big.stats.counts["depth_limit"] == 0 and np.isfinite(big.color).all()
+
+
+@pytest.mark.parametrize("camera", [dict(near=11.0),  # the near plane cuts the teapot's front away
+                                    dict(eye=(0.5, -1.0, 1.5), look_at=(0, 1, 1.0), near=0.05, fov_y=90)])  # inside
+def test_near_plane_cuts_match_the_reference(teapot, camera):
+    import dataclasses
+    scene = dataclasses.replace(teapot, camera=dataclasses.replace(teapot.camera, **camera))
+    size = 128
+    ref = reference.subdivide(scene, size, size)
+    r = _render(scene, width=size, height=size)
+    assert r.stats.counts["eye_splits"] > 0
+    mismatch = (r.alpha == 1) ^ ref.covered
+    assert mismatch.sum() <= 0.002 * ref.covered.sum()
+    both = (r.alpha == 1) & ref.covered
+    assert np.all(r.z[both] > scene.camera.near)
+    rel = np.abs(r.z[both] - ref.depth[both]) / ref.depth[both]
+    assert np.percentile(rel, 99) <= 1e-6
+    assert np.isfinite(r.color).all()
