@@ -8,8 +8,8 @@ __version__ = "0.1.0"
 
 from .options import RenderOptions
 from .scene import Scene, SceneError, SceneWarning, load_scene, scene_from_dict
-from .render import RenderError, RenderResult, RenderStats, render
+from .render import RenderError, RenderResult, RenderStats, RenderWarning, render
 from .output import write_image
 
 __all__ = ["RenderOptions", "Scene", "SceneError", "SceneWarning", "load_scene", "scene_from_dict",
-           "RenderError", "RenderResult", "RenderStats", "render", "write_image"]
+           "RenderError", "RenderResult", "RenderStats", "RenderWarning", "render", "write_image"]

@@ -74,6 +74,9 @@ def _render(args):
         raise ValueError(f"{args.output}: folder {folder} does not exist")
     names = [f.name for f in dataclasses.fields(RenderOptions)]
     options = RenderOptions(**{n: getattr(args, n) for n in names}).validated()
+    if options.aovs and ext != ".exr":
+        print(f"patchcl: warning: --aov {','.join(options.aovs)} is written only to .exr files; "
+              f"{args.output} gets colour only", file=sys.stderr)
     scene = load_scene(args.scene)
     result = render(scene, options)
     write_image(args.output, result)
@@ -88,9 +91,8 @@ def _render(args):
 
 def main(argv=None):
     from .device import DeviceError
-    from .render import RenderError
     from .scene import SceneError
-    from .subdivide import BudgetError
+    from .subdivide import RenderError
     args = build_parser().parse_args(argv)
 
     def show_warning(message, category, filename, lineno, file=None, line=None):
@@ -99,7 +101,7 @@ def main(argv=None):
     warnings.showwarning = show_warning
     try:
         return _devices() if args.command == "devices" else _render(args)
-    except (SceneError, ValueError, OSError, BudgetError, RenderError) as e:
+    except (SceneError, ValueError, OSError, RenderError) as e:
         print(f"patchcl: error: {e}", file=sys.stderr)
         return 2
     except DeviceError as e:

@@ -20,10 +20,15 @@ POCL_PLATFORM = "Portable Computing Language"
 # Which defines each kernel file reads (its header comment documents them).
 PROGRAM_DEFINES = {
     "layout": (),
-    "bound_split": ("MAX_LEVEL", "MAX_EYE_SPLITS", "ZBUF_ATOMIC64"),
+    "bound_split": ("MAX_LEVEL", "MAX_EYE_SPLITS", "STALL_LEVEL", "ZBUF_ATOMIC64"),
     "sample": ("ZBUF_ATOMIC64",),
     "shade": ("ZBUF_ATOMIC64", "N_DISTANT", "N_POINT", "HAS_SPECULAR", "TWO_SIDED", "AOV_NORMAL", "AOV_UV"),
 }
+
+
+# From this subdivision level on, bound_split.cl checks that bounds still shrink (see there); the
+# teapot at 4096x4096 needs 23 levels, so normal scenes never pay for the check.
+STALL_LEVEL = 24
 
 
 class DeviceError(RuntimeError):
@@ -52,6 +57,8 @@ def list_devices():
 
 def select_device(spec=None):
     """The device named by `spec` ('P', 'P:D' or a piece of a name), else by PYOPENCL_CTX, else PoCL."""
+    if spec is not None and not spec.strip():
+        raise DeviceError("--device '': empty; give P, P:D or a piece of a device name (see 'patchcl devices')")
     if spec is None and os.environ.get("PYOPENCL_CTX"):
         spec = os.environ["PYOPENCL_CTX"]
         source = "PYOPENCL_CTX"
@@ -82,6 +89,11 @@ def select_device(spec=None):
 
 def describe(dev):
     return f"{dev.name.strip()} ({dev.platform.name.strip()}, {dev.version.strip()})"
+
+
+def kernel_work_group_limit(kernel, dev):
+    """The largest work-group the device runs this kernel with."""
+    return int(kernel.get_work_group_info(cl.kernel_work_group_info.WORK_GROUP_SIZE, dev))
 
 
 def has_atomic64(dev):
@@ -170,6 +182,7 @@ def kernel_defines(scene, options, atomic64):
     return {
         "MAX_LEVEL": options.max_level,
         "MAX_EYE_SPLITS": options.max_eye_splits,
+        "STALL_LEVEL": STALL_LEVEL,
         "ZBUF_ATOMIC64": bool(atomic64),
         "N_DISTANT": kinds.count("distant"),
         "N_POINT": kinds.count("point"),

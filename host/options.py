@@ -43,7 +43,7 @@ class RenderOptions:
             v = getattr(self, name)
             if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 1):
                 raise ValueError(f"{name}: expected a positive integer, got {v!r}")
-        if not (isinstance(self.budget_mib, (int, float)) and self.budget_mib > 0):
+        if not (isinstance(self.budget_mib, (int, float)) and 0 < self.budget_mib < float("inf")):
             raise ValueError(f"budget_mib: expected a positive number, got {self.budget_mib!r}")
         if self.zbuffer not in ZBUFFER_MODES:
             raise ValueError(f"zbuffer: expected one of {', '.join(ZBUFFER_MODES)}, got {self.zbuffer!r}")

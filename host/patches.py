@@ -18,7 +18,12 @@ def to_clip(patches, view, samples_per_axis=1):
     xyw = cam @ view.raster_from_camera[:, :3].T  # (P, 16, 3): X, Y, W
     xyw[..., :2] *= samples_per_axis
     out = np.zeros(len(rel), dtype=CLIP_PATCH)
-    out["x"], out["y"], out["w"] = xyw[..., 0], xyw[..., 1], xyw[..., 2]
+    with np.errstate(over="ignore"):
+        out["x"], out["y"], out["w"] = xyw[..., 0], xyw[..., 1], xyw[..., 2]
+    bad = ~(np.isfinite(out["x"]).all(1) & np.isfinite(out["y"]).all(1) & np.isfinite(out["w"]).all(1))
+    if bad.any():
+        raise ValueError(f"patch {int(np.flatnonzero(bad)[0])}: control points beyond float32 range "
+                         f"after projection ({int(bad.sum())} such patches)")
     return out
 
 

@@ -1,4 +1,4 @@
-"""Numpy mirrors of kernels/records.h (one definition each; host/program.py checks the layouts
+"""Numpy mirrors of kernels/records.h (one definition each; host/device.py checks the layouts
 against the compiled kernels before the first render)."""
 import numpy as np
 
@@ -14,7 +14,7 @@ ZBUF_EMPTY = np.uint64(0xFFFFFFFFFFFFFFFF)
 
 # Subpatch classes, in the order of CLS_* in records.h: one statistics counter each.
 STAT_NAMES = ("leaves", "empty", "offscreen", "behind_eye", "splits", "eye_splits",
-              "eye_discards", "depth_limit", "overflow")
+              "eye_discards", "depth_limit", "precision_limit", "overflow")
 
 # What layout_check (kernels/layout.cl) reports, computed from the dtypes above.
 def expected_layout():

@@ -10,6 +10,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .camera import make_view
+from .device import STALL_LEVEL
 from .records import STAT_NAMES, item_hash
 
 
@@ -28,6 +29,24 @@ def clip_points(patches, view):
     """(P, 4, 4, 3) world -> (P, 4, 4, 3) raster-homogeneous (X, Y, W), float64 (patches.to_clip)."""
     rel = np.asarray(patches, dtype=np.float64) - view.eye
     return rel @ view.camera_from_world[:3, :3].T @ view.raster_from_camera[:, :3].T
+
+
+def _restrict(ctrl, u0, lu, v0, lv):
+    """(N, 16, 3) control points of the subpatches [u0, u0+1] 2^-lu x [v0, v0+1] 2^-lv of ctrl (N, 4, 4, 3)."""
+    Su = restriction_matrices(u0 * 2.0**-lu, (u0 + 1) * 2.0**-lu)
+    Sv = restriction_matrices(v0 * 2.0**-lv, (v0 + 1) * 2.0**-lv)
+    return np.einsum("npi,nijc,nqj->npqc", Su, ctrl, Sv).reshape(-1, 16, 3)
+
+
+def _box_size(ctrl, u0, lu, v0, lv, near):
+    """Larger side of each subpatch's projected box; inf where it reaches behind the near plane
+    (bound_split.cl: box_size)."""
+    sub = _restrict(ctrl, u0, lu, v0, lv)
+    W = sub[..., 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x, y = sub[..., 0] / W, sub[..., 1] / W
+    size = np.maximum(np.ptp(x, axis=1), np.ptp(y, axis=1))
+    return np.where((W > near).all(1), size, np.inf)
 
 
 def _front_bound(X, Y, W, near):
@@ -79,9 +98,7 @@ def subdivide(scene, width, height, max_level=30, max_eye_splits=24):
     items_per_level = []
     while len(patch):
         items_per_level.append(len(patch))
-        Su = restriction_matrices(u0 * 2.0**-lu, (u0 + 1) * 2.0**-lu)
-        Sv = restriction_matrices(v0 * 2.0**-lv, (v0 + 1) * 2.0**-lv)
-        sub = np.einsum("npi,nijc,nqj->npqc", Su, clip[patch], Sv).reshape(-1, 16, 3)
+        sub = _restrict(clip[patch], u0, lu, v0, lv)
         X, Y, W = sub[..., 0], sub[..., 1], sub[..., 2]
         cls = np.full(len(patch), -1)
         along_u = np.ones(len(patch), dtype=bool)
@@ -116,6 +133,15 @@ def subdivide(scene, width, height, max_level=30, max_eye_splits=24):
         leaf = todo & (ni == 1) & (nj == 1)
         cls[leaf] = 0
         split = todo & ~leaf
+        deep = np.flatnonzero(split & (lu + lv >= STALL_LEVEL))
+        if len(deep):
+            size = np.maximum(xmax - xmin, ymax - ymin)[deep]
+            du = np.where(lv[deep] == 0, 2, np.minimum(lu[deep], 1))
+            dv = 2 - du
+            up = _box_size(clip[patch[deep]], u0[deep] >> du, lu[deep] - du, v0[deep] >> dv, lv[deep] - dv, near)
+            stalled = deep[~(size <= 0.9 * up)]
+            cls[stalled] = 8
+            split[stalled] = False
 
         xr, yr = x.reshape(-1, 4, 4), y.reshape(-1, 4, 4)
         eu = (np.abs(np.diff(xr, axis=1)) + np.abs(np.diff(yr, axis=1))).sum(1).max(1)
@@ -128,7 +154,7 @@ def subdivide(scene, width, height, max_level=30, max_eye_splits=24):
         along_u[split] = u[split]
         cls[split] = 4
 
-        for k, name in enumerate(STAT_NAMES[:8]):
+        for k, name in enumerate(STAT_NAMES[:9]):
             counts[name] += int((cls == k).sum())
         if leaf.any():
             b = np.full(4, 1.0) * np.array([1, 3, 3, 1]) / 8.0

@@ -8,6 +8,7 @@ The stages, each owned by a host module mirroring a kernel file:
 from dataclasses import dataclass, field
 import sys
 import time
+import warnings
 
 import numpy as np
 import pyopencl as cl
@@ -18,13 +19,13 @@ from .options import RenderOptions
 from .patches import to_clip, to_world
 from .records import ZBUF_EMPTY, WORK_ITEM
 from .shade import shade
-from .subdivide import subdivide
+from .subdivide import RenderError, subdivide
 
 MAX_FRAME_BYTES_FRACTION = 0.5  # of the device's global memory, for the frame buffers
 
 
-class RenderError(RuntimeError):
-    """A render that cannot be done as asked (the message says why and what to change)."""
+class RenderWarning(UserWarning):
+    """A render that finished but left something out (the message says what and how much)."""
 
 
 @dataclass
@@ -66,9 +67,10 @@ class RenderStats:
                   f"splits       {c['splits']} screen, {c['eye_splits']} at the near plane",
                   f"culled       {c['offscreen']} off screen, {c['behind_eye']} behind the eye, "
                   f"{c['empty']} holding no sample",
-                  f"discarded    {c['depth_limit']} at the depth limit, {c['eye_discards']} at the eye-split limit",
-                  f"worklist     peak {self.peak_worklist_bytes / 2**20:.2f} MiB of "
-                  f"{self.budget_bytes / 2**20:.0f} MiB budget, {self.chunks} chunks"]
+                  f"discarded    {c['depth_limit']} at the depth limit, {c['precision_limit']} at float32 "
+                  f"precision, {c['eye_discards']} at the eye-split limit",
+                  f"worklist     peak {self.peak_worklist_bytes / 2**20:.3g} MiB of "
+                  f"{self.budget_bytes / 2**20:.4g} MiB budget, {self.chunks} chunks"]
         return "\n".join(lines)
 
 
@@ -112,14 +114,17 @@ def render(scene, options=None):
     height = options.height or scene.height
     dev = devmod.select_device(options.device)
     atomic64 = _zbuffer_mode(dev, options)
-    if options.work_group_size > dev.max_work_group_size:
-        raise RenderError(f"work_group_size {options.work_group_size}: {devmod.describe(dev)} allows at most "
-                          f"{dev.max_work_group_size}")
     t_build = time.perf_counter()
     ctx, queue = devmod.context_for(dev)
     defines = devmod.kernel_defines(scene, options, atomic64)
     programs = {name: devmod.get_kernels(ctx, name, defines) for name in ("bound_split", "sample", "shade")}
     programs["atomic64"] = atomic64
+    limit = devmod.kernel_work_group_limit(programs["bound_split"].bound_split, dev)
+    if options.work_group_size > limit:
+        raise RenderError(f"work_group_size {options.work_group_size}: the subdivision kernel allows at most "
+                          f"{limit} on {devmod.describe(dev)}")
+    if not np.isfinite(np.float32(scene.camera.near)):
+        raise RenderError(f"camera.near {scene.camera.near:g} is beyond float32 range")
     build_ms = 1e3 * (time.perf_counter() - t_build)
 
     t0 = time.perf_counter()
@@ -158,6 +163,12 @@ def render(scene, options=None):
         launches=launches, build_ms=build_ms, total_ms=total_ms, items_per_level=sub.items_per_level,
         counts=sub.counts, chunks=sub.chunks, peak_worklist_bytes=sub.peak_bytes,
         budget_bytes=sub.bytes_budget, covered_pixels=int(np.count_nonzero(rgba[..., 3])))
+    lost = sub.counts["depth_limit"] + sub.counts["precision_limit"]
+    if lost:
+        warnings.warn(f"{sub.counts['depth_limit']} subpatches reached the depth limit (max_level "
+                      f"{options.max_level}) and {sub.counts['precision_limit']} the limit of float32 "
+                      f"precision while their bounds still held several samples: they were discarded, "
+                      f"and the image may have holes there", RenderWarning)
     patch = uv = None
     if "patch_uv" in images:
         puv = images["patch_uv"]

@@ -846,6 +846,8 @@ def _parse_bpt(text: str, label: str) -> np.ndarray:
     if count is None or count < 0:
         raise error(number, f"expected the patch count (one integer >= 0), got {shown(tokens)}")
 
+    if count > len(lines):  # a patch takes 17 lines: refuse absurd counts before allocating
+        raise SceneError(f"{label}: the patch count is {count}, but the file has only {len(lines)} lines")
     out = np.empty((count, 4, 4, 3), dtype=np.float64)
     position = 1  # index into `lines` of the next line to read
     for patch in range(count):

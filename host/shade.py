@@ -3,6 +3,7 @@
 import numpy as np
 import pyopencl as cl
 
+from .device import kernel_work_group_limit
 from .records import MATERIAL
 
 
@@ -60,8 +61,11 @@ def shade(queue, program, defines, zbuf_g, zrec_g, world_np, patch_material, sce
         outputs["patch_uv"] = (3,)
     buffers = {name: cl.Buffer(ctx, mf.WRITE_ONLY, 4 * n * int(np.prod(shape, dtype=int)))
                for name, shape in outputs.items()}
+    kmax = kernel_work_group_limit(program.shade, queue.device)
+    lx = min(16, kmax)
+    ly = max(1, min(4, kmax // lx))
     events.append(("shade", program.shade(
-        queue, (-(-w // 16) * 16, -(-h // 4) * 4), (16, 4), zbuf_g, zrec_g, world_g, material_g, materials_g, lights_g,
+        queue, (-(-w // lx) * lx, -(-h // ly) * ly), (lx, ly), zbuf_g, zrec_g, world_g, material_g, materials_g, lights_g,
         ambient, background, np.uint32(w), np.uint32(h), *buffers.values())))
     result = {}
     for name, shape in outputs.items():

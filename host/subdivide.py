@@ -1,10 +1,11 @@
 """Host side of kernels/bound_split.cl and kernels/sample.cl: the worklist and the z-buffer.
 
 The worklist lives in one pool buffer inside the memory budget. Live items form a stack of
-segments, one per level in flight. The host pops the top segment and processes a chunk from its end
-(as much as the free space above holds, its children taking up to twice its size), then moves the
-children down over the consumed chunk, so live items stay contiguous. The children are processed
-before the rest of their level (depth first over chunks), so peak memory is bounded by the budget
+segments, one per level in flight. The host pops the top segment and processes a chunk of at most
+K items from its end, then moves the children (at most 2K) down over the consumed chunk, so live
+items stay contiguous; the children are processed before the rest of their level (depth first
+over chunks). Each level in flight keeps at most K unprocessed items, and there are at most
+2 * max_level levels, so with K = (capacity - roots) / (2 * max_level + 4) the pool never runs out,
 whatever the image size, and no work is ever dropped. One counter (the pool top) is read per chunk.
 """
 from dataclasses import dataclass, field
@@ -15,11 +16,20 @@ import pyopencl as cl
 
 from .records import LEAF_SLOT, STAT_NAMES, WORK_ITEM
 
-MIN_BUDGET_ITEMS = 4096
+MIN_BUDGET_ITEMS = 4096  # the smallest pool worth launching kernels for
 
 
-class BudgetError(RuntimeError):
+class RenderError(RuntimeError):
+    """A render that cannot be done as asked (the message says why and what to change)."""
+
+
+class BudgetError(RenderError):
     """The worklist budget cannot hold the work (the message says what to raise it to)."""
+
+
+# Subdivision that examines more subpatches than this per sample (plus a margin) has lost its way
+# (a bound that float32 cannot shrink); it stops with RenderError instead of running on.
+MAX_ITEMS_PER_SAMPLE = 64
 
 
 @dataclass
@@ -38,10 +48,13 @@ def _round_up(n, m):
     return (n + m - 1) // m * m
 
 
-def pool_capacity(budget_bytes):
-    """Items in the pool: each costs its 16 bytes plus half a leaf slot (8 bytes per chunk item,
-    and a chunk is at most half the pool)."""
-    return int(budget_bytes) // (WORK_ITEM.itemsize + LEAF_SLOT.itemsize // 2)
+def schedule(budget_bytes, max_alloc, n_patches, max_level):
+    """(pool capacity, chunk size K) for a budget: 16 bytes per pool item plus an 8-byte leaf slot
+    per chunk item; the pool at most what one device allocation and a uint index hold."""
+    depth = 2 * max_level + 4
+    capacity = int(budget_bytes) * depth // (WORK_ITEM.itemsize * depth + LEAF_SLOT.itemsize)
+    capacity = min(capacity, max_alloc // WORK_ITEM.itemsize, 2**31)
+    return capacity, (capacity - n_patches) // depth
 
 
 def subdivide(queue, programs, clip_g, n_patches, ws, hs, near, zbuf_g, zrec_g, options):
@@ -50,12 +63,13 @@ def subdivide(queue, programs, clip_g, n_patches, ws, hs, near, zbuf_g, zrec_g, 
     Returns SubdivisionStats. Raises BudgetError if the budget holds less than the work needs."""
     ctx = queue.context
     stats = SubdivisionStats(bytes_budget=int(options.budget_mib * 2**20))
-    capacity = pool_capacity(stats.bytes_budget)
-    max_chunk = capacity // 2
-    if capacity < MIN_BUDGET_ITEMS or 3 * n_patches > capacity:
-        need = max(MIN_BUDGET_ITEMS, 3 * n_patches) * (WORK_ITEM.itemsize + LEAF_SLOT.itemsize // 2)
+    capacity, max_chunk = schedule(stats.bytes_budget, ctx.devices[0].max_mem_alloc_size, n_patches,
+                                   options.max_level)
+    if capacity < MIN_BUDGET_ITEMS + n_patches or max_chunk < 1:
+        need = (MIN_BUDGET_ITEMS + n_patches) * (WORK_ITEM.itemsize + LEAF_SLOT.itemsize)
         raise BudgetError(f"budget_mib {options.budget_mib:g} is too small for {n_patches} patches: "
                           f"use at least {need / 2**20:.3f}")
+    max_items = MAX_ITEMS_PER_SAMPLE * ws * hs + 16 * n_patches + 2**22
     stats.pool_capacity = capacity
     stats.counts = dict.fromkeys(STAT_NAMES, 0)
     if n_patches == 0:
@@ -83,10 +97,8 @@ def subdivide(queue, programs, clip_g, n_patches, ws, hs, near, zbuf_g, zrec_g, 
     while segments:
         off, n, level = segments.pop()
         top = off + n
-        k = min(n, (capacity - top) // 2, max_chunk)
-        if k < 1:
-            raise BudgetError(f"budget_mib {options.budget_mib:g} ran out at subdivision level {level} "
-                              f"with {top} live subpatches: raise the budget")
+        k = min(n, max_chunk)
+        assert top + 2 * k <= capacity, "the chunk schedule bounds the pool"
         first = top - k
         top_np[0] = top
         cl.enqueue_copy(queue, top_g, top_np)
@@ -101,12 +113,18 @@ def subdivide(queue, programs, clip_g, n_patches, ws, hs, near, zbuf_g, zrec_g, 
         stats.events.append(("commit", commit(
             queue, (gsize,), (wg,), pool_g, u32(first), u32(k), slots_g, zbuf_g, zrec_g)))
         cl.enqueue_copy(queue, top_np, top_g)  # blocking: the one counter read per chunk
-        children = min(int(top_np[0]), capacity) - top
+        if int(top_np[0]) > capacity:
+            raise RuntimeError(f"internal error: the pool overflowed at level {level}")
+        children = int(top_np[0]) - top
 
         while len(stats.items_per_level) <= level:
             stats.items_per_level.append(0)
         stats.items_per_level[level] += k
         stats.chunks += 1
+        if sum(stats.items_per_level) > max_items:
+            raise RenderError(f"subdivision stopped after {max_items} subpatches ({MAX_ITEMS_PER_SAMPLE} per "
+                              f"sample): the view magnifies the scene beyond float32 precision (a tiny "
+                              f"fov_y, or patches huge against their distance from the eye)")
         stats.peak_items = max(stats.peak_items, top + children)
         if options.progress:
             print(f"patchcl: level {level}: {k} subpatches, {children} children", file=sys.stderr)
@@ -125,7 +143,5 @@ def subdivide(queue, programs, clip_g, n_patches, ws, hs, near, zbuf_g, zrec_g, 
     counts = np.empty(len(STAT_NAMES), dtype=np.uint32)
     cl.enqueue_copy(queue, counts, stats_g)
     stats.counts = dict(zip(STAT_NAMES, (int(c) for c in counts)))
-    if stats.counts["overflow"]:
-        raise RuntimeError(f"internal error: {stats.counts['overflow']} subpatches overflowed the pool")
-    stats.peak_bytes = stats.peak_items * item + min(max_chunk, stats.peak_items) * LEAF_SLOT.itemsize
+    stats.peak_bytes = stats.peak_items * item + max_chunk * LEAF_SLOT.itemsize
     return stats

@@ -2,10 +2,13 @@
    bound each subpatch, then cull it, make it a leaf that writes its sample into the z-buffer, or
    split it in two and append the halves to the pool.
 
-   Compile-time constants (host/program.py: kernel_defines):
+   Compile-time constants (host/device.py: kernel_defines):
      MAX_LEVEL       uint  most halvings of the parameter range in u and in v (u0, v0 fit 32 bits)
      MAX_EYE_SPLITS  uint  most splits of a subpatch that straddles the near plane before it is
                            discarded (counted)
+     STALL_LEVEL     uint  from this level (lu + lv) on, a subpatch about to split is checked
+                           against the rectangle two levels up: a bound that no longer shrinks has
+                           reached float32 rounding and the subpatch is discarded (counted)
      ZBUF_ATOMIC64   0|1   see zbuffer.h
 
    The bound: with every control point in front of the near plane (w > near) the patch lies in the
@@ -40,6 +43,37 @@ inline int samples_in(float lo, float hi, uint n, int* first)
     int i0 = max((int)a, 0), i1 = min((int)b, (int)n - 1);
     *first = i0;
     return max(i1 - i0 + 1, 0);
+}
+
+/* The larger side of the projected box of the subpatch [u0, u0+1] 2^-lu x [v0, v0+1] 2^-lv;
+   infinite where it reaches behind the near plane. */
+inline float box_size(__global const clip_patch* patch, uint u0, uint lu, uint v0, uint lv, float near)
+{
+    float Su[16], Sv[16], X[16], Y[16], W[16];
+    restriction_matrix(ldexp((float)u0, -(int)lu), ldexp((float)(u0 + 1u), -(int)lu), Su);
+    restriction_matrix(ldexp((float)v0, -(int)lv), ldexp((float)(v0 + 1u), -(int)lv), Sv);
+    restrict_component(patch->x, Su, Sv, X);
+    restrict_component(patch->y, Su, Sv, Y);
+    restrict_component(patch->w, Su, Sv, W);
+    float xmin = INFINITY, xmax = -INFINITY, ymin = INFINITY, ymax = -INFINITY;
+    for (int k = 0; k < 16; ++k) {
+        if (!(W[k] > near)) return INFINITY;
+        float x = X[k] / W[k], y = Y[k] / W[k];
+        xmin = fmin(xmin, x); xmax = fmax(xmax, x);
+        ymin = fmin(ymin, y); ymax = fmax(ymax, y);
+    }
+    return fmax(xmax - xmin, ymax - ymin);
+}
+
+/* The rectangle two halvings up (one in each direction, or two in the only split one) holds this
+   one and four times its parameter area: a bound that still shrinks is at most about half its
+   size. One above 0.9 of it has reached float32 rounding. */
+inline int bound_stalled(__global const clip_patch* patch, work_item it, uint lu, uint lv, float size,
+                         float near)
+{
+    uint du = lv == 0u ? 2u : min(lu, 1u), dv = 2u - du;
+    float up = box_size(patch, it.u0 >> du, lu - du, it.v0 >> dv, lv - dv, near);
+    return !(size <= 0.9f * up);
 }
 
 inline int classify(__global const clip_patch* patch, work_item it, uint ws, uint hs, float near,
@@ -103,6 +137,8 @@ inline int classify(__global const clip_patch* patch, work_item it, uint ws, uin
         slot->depth_bits = as_uint(centre_value(W));
         return CLS_LEAF;
     }
+    if (lu + lv >= STALL_LEVEL && bound_stalled(patch, it, lu, lv, fmax(xmax - xmin, ymax - ymin), near))
+        return CLS_PRECISION;
     int u = split_along_u(x, y);
     if (u ? lu >= MAX_LEVEL : lv >= MAX_LEVEL)
         u = !u;

@@ -60,7 +60,8 @@ typedef struct {
 #define CLS_EYE_SPLIT   5   /* straddles the near plane: split without a screen bound */
 #define CLS_EYE_DISCARD 6   /* still straddles after MAX_EYE_SPLITS eye splits: discarded */
 #define CLS_DEPTH_LIMIT 7   /* holds several samples at MAX_LEVEL in both directions: discarded */
-#define CLS_OVERFLOW    8   /* children that did not fit the pool (the host prevents this) */
-#define NSTATS          9
+#define CLS_PRECISION   8   /* holds several samples, but its bound stopped shrinking (float32): discarded */
+#define CLS_OVERFLOW    9   /* children that did not fit the pool (the host prevents this) */
+#define NSTATS          10
 
 #endif

@@ -3,7 +3,7 @@
    (two-sided: the normal is turned towards the viewer for shading only).
    At one sample per pixel the resolve stage is this kernel's write; a filter comes with anti-aliasing.
 
-   Compile-time constants (host/program.py: kernel_defines):
+   Compile-time constants (host/device.py: kernel_defines):
      N_DISTANT     uint  distant lights; lights[] holds (colour * intensity, unit vector to light)
      N_POINT       uint  point lights, after the distant ones: (colour * intensity, position - eye)
      HAS_SPECULAR  0|1   any material with ks > 0 lit by a distant or point light

@@ -88,6 +88,9 @@ def test_unknown_key_warns_and_bad_flags_fail_cleanly(tmp_path):
                           (["-o", str(tmp_path / "no" / "x.png")], "does not exist"),
                           (["-o", str(tmp_path / "x.png"), "--aov", "depthz"], "unknown output 'depthz'"),
                           (["-o", str(tmp_path / "x.png"), "--budget-mib", "0.001"], "too small"),
+                          (["-o", str(tmp_path / "x.png"), "--budget-mib", "inf"], "budget_mib"),
+                          (["-o", str(tmp_path / "x.png"), "--device", ""], "empty"),
+                          (["-o", str(tmp_path / "x.png"), "--width", "0"], "width"),
                           (["-o", str(tmp_path / "x.png"), "--device", "no-such-device"], "no platform or device")):
         p = run("patchcl", "render", str(TEAPOT), *args)
         assert p.returncode in (1, 2) and message in p.stderr and "Traceback" not in p.stderr, (args, p.stderr)
@@ -148,3 +151,17 @@ def test_pyopencl_ctx_picks_the_device_and_bad_values_are_named(tmp_path):
     p = subprocess.run(["patchcl", "render", str(TEAPOT), "-o", str(out)], capture_output=True, text=True,
                        env=env, timeout=300)
     assert p.returncode == 1 and "PYOPENCL_CTX '7:3': no device 7:3" in p.stderr
+
+
+def test_peer_compare_tool_finds_no_difference_against_itself(tmp_path):
+    # A stand-in for the peer's output: this renderer's own frame in the peer's file formats.
+    scene = patchcl.load_scene(TEAPOT)
+    r = patchcl.render(scene, patchcl.RenderOptions(width=48, height=40))
+    rgb = (np.round(np.clip(r.color, 0, 1) * 255)).astype(np.uint8)
+    assert oiio.ImageBuf(rgb).write(str(tmp_path / "peer.png"))
+    np.save(tmp_path / "peer_depth.npy", r.z)
+    p = run(sys.executable, str(ROOT / "tools" / "peer_compare.py"), str(tmp_path / "peer"), "--json")
+    assert p.returncode == 0, p.stderr
+    import json
+    m = json.loads(p.stdout)
+    assert m["coverage_xor_px"] == 0 and m["rgb_absdiff_mean_255"] == 0 and m["depth_rel_p99"] == 0

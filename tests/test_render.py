@@ -278,3 +278,55 @@ def test_near_plane_cuts_match_the_reference(teapot, camera):
     rel = np.abs(r.z[both] - ref.depth[both]) / ref.depth[both]
     assert np.percentile(rel, 99) <= 1e-6
     assert np.isfinite(r.color).all()
+
+
+def _ground(half_width, size=128):
+    """A flat square patch of the given half width, seen from 1 unit above it towards the horizon."""
+    s = np.linspace(-half_width, half_width, 4)
+    patch = np.array([[[x, y, 0.0] for y in s] for x in s])
+    return patchcl.scene_from_dict({
+        "image": {"width": size, "height": size},
+        "camera": {"eye": [0, 0, 1], "look_at": [0, 10, 0.5], "near": 0.01, "fov_y": 60},
+        "objects": [{"patches": [patch.tolist()]}]})
+
+
+def test_large_ill_conditioned_patch_matches_reference_until_float32_runs_out():
+    # 2e4 units wide from 1 unit away: deep (48 levels) but still within float32: no discards.
+    scene = _ground(2e4)
+    ref = reference.subdivide(scene, 128, 128)
+    r = _render(scene)
+    assert ref.counts["precision_limit"] == 0 and r.stats.counts["precision_limit"] == 0
+    assert len(r.stats.items_per_level) > 40
+    assert np.array_equal(r.alpha == 1, ref.covered)
+    # 1e6 units: float32 cannot resolve the patch near the eye. It must finish quickly, count the
+    # subpatches it gave up on, and say so.
+    with pytest.warns(patchcl.RenderWarning, match="float32 precision"):
+        r = _render(_ground(1e6))
+    assert r.stats.counts["precision_limit"] > 0
+    assert sum(r.stats.items_per_level) < 64 * 128 * 128
+
+
+@pytest.mark.parametrize("size", [32, 64])
+def test_magnification_beyond_float32_finishes_and_says_so(teapot, size):
+    # A 1e-9 degree field of view: float32 cannot resolve a pixel. Either the bounds are seen to
+    # stall (discarded, counted, warned) or the subpatch count passes its limit (RenderError).
+    import dataclasses
+    import warnings
+    scene = dataclasses.replace(teapot, camera=dataclasses.replace(teapot.camera, fov_y=1e-9))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        try:
+            r = _render(scene, width=size, height=size)
+        except patchcl.RenderError as e:
+            assert "beyond float32 precision" in str(e)
+            return
+    assert r.stats.counts["precision_limit"] + r.stats.counts["depth_limit"] > 0
+    assert any(issubclass(w.category, patchcl.RenderWarning) for w in caught)
+
+
+def test_depth_limit_is_counted_like_the_reference_and_warned(teapot):
+    ref = reference.subdivide(teapot, 64, 64, max_level=3)
+    with pytest.warns(patchcl.RenderWarning, match="depth limit"):
+        r = _render(teapot, width=64, height=64, max_level=3)
+    assert r.stats.counts["depth_limit"] == ref.counts["depth_limit"] > 0
+    assert np.array_equal(r.alpha == 1, ref.covered)

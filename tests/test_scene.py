@@ -23,6 +23,7 @@ from patchcl.scene import (
 )
 
 SHARED_DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+PROJECT_SCENES = Path(__file__).resolve().parents[1] / "scenes"
 
 # A flat 4x4 grid of control points in the z = 0 plane: point [i][j] = (i, j, 0).
 FLAT_PATCH = [[[i, j, 0] for j in range(4)] for i in range(4)]
@@ -80,8 +81,9 @@ def surface_points(patches: np.ndarray, samples: int = 65) -> np.ndarray:
 # .bpt files
 
 
-def test_teapot_loads_with_the_known_bounding_box() -> None:
-    teapot = SHARED_DATA / "teapot.bpt"
+@pytest.mark.parametrize("where", ["project", "shared"])
+def test_teapot_loads_with_the_known_bounding_box(where: str) -> None:
+    teapot = (PROJECT_SCENES if where == "project" else SHARED_DATA) / "teapot.bpt"
     if not teapot.is_file():
         pytest.skip(f"shared data not present: {teapot}")
     patches = load_bpt(teapot)
