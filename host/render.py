@@ -112,7 +112,15 @@ def render(scene, options=None):
     options = (options or RenderOptions()).validated()
     width = options.width or scene.width
     height = options.height or scene.height
+    if not np.isfinite(np.float32(scene.camera.near)):
+        raise RenderError(f"camera.near {scene.camera.near:g} is beyond float32 range")
     dev = devmod.select_device(options.device)
+    n = width * height
+    frame_bytes = n * (8 + WORK_ITEM.itemsize + 16 + 4 + 12 * (len(options.aovs)))
+    limit = min(dev.global_mem_size * MAX_FRAME_BYTES_FRACTION, dev.max_mem_alloc_size * 4)
+    if frame_bytes > limit or n * WORK_ITEM.itemsize > dev.max_mem_alloc_size or n >= 2**32:
+        raise RenderError(f"a {width}x{height} image needs {frame_bytes / 2**30:.2f} GiB of frame buffers; "
+                          f"{devmod.describe(dev)} allows {limit / 2**30:.2f} GiB")
     atomic64 = _zbuffer_mode(dev, options)
     t_build = time.perf_counter()
     ctx, queue = devmod.context_for(dev)
@@ -123,17 +131,9 @@ def render(scene, options=None):
     if options.work_group_size > limit:
         raise RenderError(f"work_group_size {options.work_group_size}: the subdivision kernel allows at most "
                           f"{limit} on {devmod.describe(dev)}")
-    if not np.isfinite(np.float32(scene.camera.near)):
-        raise RenderError(f"camera.near {scene.camera.near:g} is beyond float32 range")
     build_ms = 1e3 * (time.perf_counter() - t_build)
 
     t0 = time.perf_counter()
-    n = width * height
-    frame_bytes = n * (8 + WORK_ITEM.itemsize + 16 + 4 + 12 * (len(options.aovs)))
-    limit = min(dev.global_mem_size * MAX_FRAME_BYTES_FRACTION, dev.max_mem_alloc_size * 4)
-    if frame_bytes > limit or n * WORK_ITEM.itemsize > dev.max_mem_alloc_size or n >= 2**32:
-        raise RenderError(f"a {width}x{height} image needs {frame_bytes / 2**30:.2f} GiB of frame buffers; "
-                          f"{devmod.describe(dev)} allows {limit / 2**30:.2f} GiB")
     view = make_view(scene.camera, width, height)
     clip_np = to_clip(scene.patches, view)
     world_np = to_world(scene.patches, view)

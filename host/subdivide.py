@@ -10,12 +10,14 @@ whatever the image size, and no work is ever dropped. One counter (the pool top)
 """
 from dataclasses import dataclass, field
 import sys
+import time
 
 import numpy as np
 import pyopencl as cl
 
 from .records import LEAF_SLOT, STAT_NAMES, WORK_ITEM
 
+PROGRESS_SECONDS = 0.5  # --progress prints at most this often
 MIN_BUDGET_ITEMS = 4096  # the smallest pool worth launching kernels for
 
 
@@ -93,12 +95,14 @@ def subdivide(queue, programs, clip_g, n_patches, ws, hs, near, zbuf_g, zrec_g, 
     item = WORK_ITEM.itemsize
     top_np = np.zeros(1, dtype=np.uint32)
 
+    next_report = time.monotonic()
     segments = [(0, n_patches, 0)]  # (offset, count, level); the last one ends at the pool top
     while segments:
         off, n, level = segments.pop()
         top = off + n
         k = min(n, max_chunk)
-        assert top + 2 * k <= capacity, "the chunk schedule bounds the pool"
+        if top + 2 * k > capacity:
+            raise RuntimeError(f"internal error: the chunk schedule overran the pool at level {level}")
         first = top - k
         top_np[0] = top
         cl.enqueue_copy(queue, top_g, top_np)
@@ -126,8 +130,10 @@ def subdivide(queue, programs, clip_g, n_patches, ws, hs, near, zbuf_g, zrec_g, 
                               f"sample): the view magnifies the scene beyond float32 precision (a tiny "
                               f"fov_y, or patches huge against their distance from the eye)")
         stats.peak_items = max(stats.peak_items, top + children)
-        if options.progress:
-            print(f"patchcl: level {level}: {k} subpatches, {children} children", file=sys.stderr)
+        if options.progress and (time.monotonic() >= next_report or not segments and not children):
+            next_report = time.monotonic() + PROGRESS_SECONDS
+            print(f"patchcl: {sum(stats.items_per_level)} subpatches examined, level {level}, "
+                  f"{top - k + children} live, {stats.chunks} chunks", file=sys.stderr)
 
         # Move the children down over the consumed chunk, in pieces that do not overlap.
         for done in range(0, children, k):

@@ -45,16 +45,23 @@ inline int samples_in(float lo, float hi, uint n, int* first)
     return max(i1 - i0 + 1, 0);
 }
 
-/* The larger side of the projected box of the subpatch [u0, u0+1] 2^-lu x [v0, v0+1] 2^-lv;
-   infinite where it reaches behind the near plane. */
-inline float box_size(__global const clip_patch* patch, uint u0, uint lu, uint v0, uint lv, float near)
+/* Control points of the subpatch [u0, u0+1] 2^-lu x [v0, v0+1] 2^-lv, from the patch's own. */
+inline void subpatch(__global const clip_patch* patch, uint u0, uint lu, uint v0, uint lv,
+                     float X[16], float Y[16], float W[16])
 {
-    float Su[16], Sv[16], X[16], Y[16], W[16];
+    float Su[16], Sv[16];
     restriction_matrix(ldexp((float)u0, -(int)lu), ldexp((float)(u0 + 1u), -(int)lu), Su);
     restriction_matrix(ldexp((float)v0, -(int)lv), ldexp((float)(v0 + 1u), -(int)lv), Sv);
     restrict_component(patch->x, Su, Sv, X);
     restrict_component(patch->y, Su, Sv, Y);
     restrict_component(patch->w, Su, Sv, W);
+}
+
+/* The larger side of the projected box of a subpatch; infinite where it reaches behind the near plane. */
+inline float box_size(__global const clip_patch* patch, uint u0, uint lu, uint v0, uint lv, float near)
+{
+    float X[16], Y[16], W[16];
+    subpatch(patch, u0, lu, v0, lv, X, Y, W);
     float xmin = INFINITY, xmax = -INFINITY, ymin = INFINITY, ymax = -INFINITY;
     for (int k = 0; k < 16; ++k) {
         if (!(W[k] > near)) return INFINITY;
@@ -80,12 +87,8 @@ inline int classify(__global const clip_patch* patch, work_item it, uint ws, uin
                     leaf_slot* slot, int* along_u)
 {
     uint lu = LEVEL_U(it.levels), lv = LEVEL_V(it.levels);
-    float Su[16], Sv[16], X[16], Y[16], W[16];
-    restriction_matrix(ldexp((float)it.u0, -(int)lu), ldexp((float)(it.u0 + 1u), -(int)lu), Su);
-    restriction_matrix(ldexp((float)it.v0, -(int)lv), ldexp((float)(it.v0 + 1u), -(int)lv), Sv);
-    restrict_component(patch->x, Su, Sv, X);
-    restrict_component(patch->y, Su, Sv, Y);
-    restrict_component(patch->w, Su, Sv, W);
+    float X[16], Y[16], W[16];
+    subpatch(patch, it.u0, lu, it.v0, lv, X, Y, W);
 
     float wmin = W[0], wmax = W[0];
     for (int k = 1; k < 16; ++k) { wmin = fmin(wmin, W[k]); wmax = fmax(wmax, W[k]); }
