@@ -28,13 +28,16 @@ class View:
         return self.raster_from_camera @ self.camera_from_world
 
 
+def _unit(v):
+    v = v / np.abs(v).max()  # scaled first, so that tiny or huge vectors normalise too
+    return v / np.linalg.norm(v)
+
+
 def camera_from_world(eye, look_at, up):
     """Rigid map with the camera at the origin looking down -Z, `up` projected to +Y."""
     eye = np.asarray(eye, dtype=np.float64)
-    forward = np.asarray(look_at, dtype=np.float64) - eye
-    forward /= np.linalg.norm(forward)
-    right = np.cross(forward, np.asarray(up, dtype=np.float64))
-    right /= np.linalg.norm(right)
+    forward = _unit(np.asarray(look_at, dtype=np.float64) - eye)
+    right = _unit(np.cross(forward, _unit(np.asarray(up, dtype=np.float64))))
     true_up = np.cross(right, forward)
     m = np.eye(4)
     m[0, :3], m[1, :3], m[2, :3] = right, true_up, -forward

@@ -4,6 +4,7 @@ from dataclasses import dataclass, field, fields
 
 AOV_NAMES = ("normal", "uv")
 ZBUFFER_MODES = ("auto", "atomic64", "two-pass")
+MAX_BUDGET_MIB = 2**24  # 16 TiB: beyond any device; the pool is capped by the device's allocation limit
 
 
 def _opt(default, doc, **extra):
@@ -25,8 +26,10 @@ class RenderOptions:
                                 "depth min, then payload), auto (atomic64 where the device has it)",
                         type=str, choices=ZBUFFER_MODES)
     max_level: int = _opt(30, "most halvings of a patch's parameter range in u and in v (1..30)", type=int)
-    max_eye_splits: int = _opt(24, "most splits of a subpatch straddling the near plane before it "
+    max_eye_splits: int = _opt(48, "most splits of a subpatch straddling the near plane before it "
                                    "is discarded (and counted)", type=int)
+    max_subpatches_per_sample: int = _opt(256, "stop with an error when subdivision examines more "
+                                               "subpatches than this per sample (a runaway view)", type=int)
     two_sided: bool = _opt(True, "shade both sides of a surface (turn the normal to the viewer)")
     progress: bool = _opt(False, "print progress of the subdivision to stderr")
 
@@ -39,12 +42,17 @@ class RenderOptions:
         for a in aovs:
             if a not in AOV_NAMES:
                 raise ValueError(f"aovs: unknown output {a!r} (known: {', '.join(AOV_NAMES)})")
-        for name in ("width", "height", "work_group_size"):
+        for name in ("width", "height", "work_group_size", "max_level", "max_eye_splits",
+                     "max_subpatches_per_sample"):
+            if isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name}: expected an integer, got {getattr(self, name)!r}")
+        for name in ("width", "height", "work_group_size", "max_subpatches_per_sample"):
             v = getattr(self, name)
             if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 1):
                 raise ValueError(f"{name}: expected a positive integer, got {v!r}")
-        if not (isinstance(self.budget_mib, (int, float)) and 0 < self.budget_mib < float("inf")):
-            raise ValueError(f"budget_mib: expected a positive number, got {self.budget_mib!r}")
+        if isinstance(self.budget_mib, bool) or not (isinstance(self.budget_mib, (int, float))
+                                                     and 0 < self.budget_mib <= MAX_BUDGET_MIB):
+            raise ValueError(f"budget_mib: expected a number in (0, {MAX_BUDGET_MIB}], got {self.budget_mib!r}")
         if self.zbuffer not in ZBUFFER_MODES:
             raise ValueError(f"zbuffer: expected one of {', '.join(ZBUFFER_MODES)}, got {self.zbuffer!r}")
         if not (isinstance(self.max_level, int) and 1 <= self.max_level <= 30):

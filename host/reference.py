@@ -85,7 +85,7 @@ class ReferenceFrame:
         return np.stack([(self.u0 + 0.5) * 2.0**-lu, (self.v0 + 0.5) * 2.0**-lv], -1)
 
 
-def subdivide(scene, width, height, max_level=30, max_eye_splits=24):
+def subdivide(scene, width, height, max_level=30, max_eye_splits=48):
     """Catmull subdivision of the scene into a z-buffer (kernels/bound_split.cl + sample.cl)."""
     view = make_view(scene.camera, width, height)
     clip = clip_points(scene.patches, view)
@@ -123,16 +123,16 @@ def subdivide(scene, width, height, max_level=30, max_eye_splits=24):
         ni, nj = np.maximum(i1 - i0 + 1, 0), np.maximum(j1 - j0 + 1, 0)
         cls[todo & ((ni == 0) | (nj == 0))] = 1
         todo &= cls == -1
+        leaf = todo & (ni == 1) & (nj == 1)
+        cls[leaf] = 0
+        todo &= ~leaf
         eye_cases = todo & straddle
         eye_u = np.where(lu <= lv, lu < max_level, lv >= max_level)
         discard = (eye >= max_eye_splits) | ((lu >= max_level) & (lv >= max_level))
         cls[eye_cases & discard] = 6
         cls[eye_cases & ~discard] = 5
         along_u[eye_cases] = eye_u[eye_cases]
-        todo &= ~straddle
-        leaf = todo & (ni == 1) & (nj == 1)
-        cls[leaf] = 0
-        split = todo & ~leaf
+        split = todo & ~straddle
         deep = np.flatnonzero(split & (lu + lv >= STALL_LEVEL))
         if len(deep):
             size = np.maximum(xmax - xmin, ymax - ymin)[deep]
@@ -158,7 +158,8 @@ def subdivide(scene, width, height, max_level=30, max_eye_splits=24):
             counts[name] += int((cls == k).sum())
         if leaf.any():
             b = np.full(4, 1.0) * np.array([1, 3, 3, 1]) / 8.0
-            centre = np.einsum("p,q,npq->n", b, b, W[leaf].reshape(-1, 4, 4))
+            centre = np.maximum(np.einsum("p,q,npq->n", b, b, W[leaf].reshape(-1, 4, 4)),
+                                np.nextafter(np.float32(near), np.float32(np.inf)))
             levels = lu | (lv << 8) | (eye << 16)
             leaves.append(dict(sample=(j0[leaf] * width + i0[leaf]).astype(np.int64), depth=centre,
                                hash=item_hash(patch[leaf], u0[leaf], v0[leaf], levels[leaf]).astype(np.int64),

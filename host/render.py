@@ -112,7 +112,7 @@ def render(scene, options=None):
     options = (options or RenderOptions()).validated()
     width = options.width or scene.width
     height = options.height or scene.height
-    if not np.isfinite(np.float32(scene.camera.near)):
+    if not abs(scene.camera.near) < float(np.finfo(np.float32).max):
         raise RenderError(f"camera.near {scene.camera.near:g} is beyond float32 range")
     dev = devmod.select_device(options.device)
     n = width * height
@@ -163,12 +163,13 @@ def render(scene, options=None):
         launches=launches, build_ms=build_ms, total_ms=total_ms, items_per_level=sub.items_per_level,
         counts=sub.counts, chunks=sub.chunks, peak_worklist_bytes=sub.peak_bytes,
         budget_bytes=sub.bytes_budget, covered_pixels=int(np.count_nonzero(rgba[..., 3])))
-    lost = sub.counts["depth_limit"] + sub.counts["precision_limit"]
-    if lost:
-        warnings.warn(f"{sub.counts['depth_limit']} subpatches reached the depth limit (max_level "
-                      f"{options.max_level}) and {sub.counts['precision_limit']} the limit of float32 "
-                      f"precision while their bounds still held several samples: they were discarded, "
-                      f"and the image may have holes there", RenderWarning)
+    c = sub.counts
+    if c["depth_limit"] + c["precision_limit"] + c["eye_discards"]:
+        warnings.warn(f"subpatches whose bounds still held several samples were discarded, so the image "
+                      f"may have holes there: {c['depth_limit']} at the depth limit (max_level "
+                      f"{options.max_level}), {c['precision_limit']} at the limit of float32 precision, "
+                      f"{c['eye_discards']} straddling the near plane (max_eye_splits "
+                      f"{options.max_eye_splits})", RenderWarning)
     patch = uv = None
     if "patch_uv" in images:
         puv = images["patch_uv"]

@@ -766,6 +766,9 @@ def _os_reason(error: OSError) -> str:
 
 def _read_text(path: str) -> str:
     # Undecodable bytes become U+FFFD, so a binary file fails as "expected a number" with a line.
+    # Only regular files: a device or a pipe (/dev/zero) could be read forever.
+    if Path(path).exists() and not Path(path).is_file():
+        raise OSError(f"not a regular file")
     return Path(path).read_bytes().decode("utf-8", errors="replace")
 
 
@@ -773,6 +776,8 @@ def load_scene(path: str | os.PathLike) -> Scene:
     """Read and validate a JSON scene file; relative file names inside resolve against its folder."""
     label = os.fsdecode(path)
     try:
+        if Path(label).exists() and not Path(label).is_file():
+            raise OSError("not a regular file")
         text = Path(label).read_text(encoding="utf-8-sig")
     except OSError as e:
         raise SceneError(f"{label}: cannot read: {_os_reason(e)}") from None
@@ -784,6 +789,8 @@ def load_scene(path: str | os.PathLike) -> Scene:
         raise SceneError(f"{label}:{e.lineno}:{e.colno}: invalid JSON: {e.msg}") from None
     except RecursionError:
         raise SceneError(f"{label}: invalid JSON: nested too deeply") from None
+    except ValueError as e:  # e.g. an integer of more than 4300 digits
+        raise SceneError(f"{label}: invalid JSON: {e}") from None
     return scene_from_dict(data, path=label, base_dir=os.path.dirname(label))
 
 

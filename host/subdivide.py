@@ -29,10 +29,6 @@ class BudgetError(RenderError):
     """The worklist budget cannot hold the work (the message says what to raise it to)."""
 
 
-# Subdivision that examines more subpatches than this per sample (plus a margin) has lost its way
-# (a bound that float32 cannot shrink); it stops with RenderError instead of running on.
-MAX_ITEMS_PER_SAMPLE = 64
-
 
 @dataclass
 class SubdivisionStats:
@@ -71,7 +67,10 @@ def subdivide(queue, programs, clip_g, n_patches, ws, hs, near, zbuf_g, zrec_g, 
         need = (MIN_BUDGET_ITEMS + n_patches) * (WORK_ITEM.itemsize + LEAF_SLOT.itemsize)
         raise BudgetError(f"budget_mib {options.budget_mib:g} is too small for {n_patches} patches: "
                           f"use at least {need / 2**20:.3f}")
-    max_items = MAX_ITEMS_PER_SAMPLE * ws * hs + 16 * n_patches + 2**22
+    # Subdivision that examines more subpatches than this has lost its way (bounds that float32
+    # cannot shrink); it stops with RenderError rather than running on. Each layer of surface over
+    # the frame costs about 2.5 subpatches per sample.
+    max_items = options.max_subpatches_per_sample * ws * hs + 16 * n_patches + 2**22
     stats.pool_capacity = capacity
     stats.counts = dict.fromkeys(STAT_NAMES, 0)
     if n_patches == 0:
@@ -126,9 +125,12 @@ def subdivide(queue, programs, clip_g, n_patches, ws, hs, near, zbuf_g, zrec_g, 
         stats.items_per_level[level] += k
         stats.chunks += 1
         if sum(stats.items_per_level) > max_items:
-            raise RenderError(f"subdivision stopped after {max_items} subpatches ({MAX_ITEMS_PER_SAMPLE} per "
-                              f"sample): the view magnifies the scene beyond float32 precision (a tiny "
-                              f"fov_y, or patches huge against their distance from the eye)")
+            raise RenderError(f"subdivision stopped after {max_items} subpatches (max_subpatches_per_sample "
+                              f"{options.max_subpatches_per_sample}): either the view magnifies the scene "
+                              f"beyond float32 precision (a tiny fov_y, or patches huge against their "
+                              f"distance from the eye), or the surface lies in about "
+                              f"{options.max_subpatches_per_sample // 2.5:.0f} layers over the frame; "
+                              f"raise --max-subpatches-per-sample for the latter")
         stats.peak_items = max(stats.peak_items, top + children)
         if options.progress and (time.monotonic() >= next_report or not segments and not children):
             next_report = time.monotonic() + PROGRESS_SECONDS

@@ -128,17 +128,18 @@ inline int classify(__global const clip_patch* patch, work_item it, uint ws, uin
     int nj = samples_in(ymin, ymax, hs, &j0);
     if (ni == 0 || nj == 0)
         return CLS_EMPTY;
+    if (ni == 1 && nj == 1) {
+        /* A leaf; one straddling the near plane writes a depth kept in front of it. */
+        slot->sample = (uint)j0 * ws + (uint)i0;
+        slot->depth_bits = as_uint(fmax(centre_value(W), nextafter(near, INFINITY)));
+        return CLS_LEAF;
+    }
     if (straddles) {
-        /* Its visible part may hold samples, but the leaf's depth would not be in front: split. */
+        /* Its visible part holds several samples: split, alternately in u and v. */
         *along_u = lu <= lv ? lu < MAX_LEVEL : lv >= MAX_LEVEL;
         if (EYE_SPLITS(it.levels) >= MAX_EYE_SPLITS || (lu >= MAX_LEVEL && lv >= MAX_LEVEL))
             return CLS_EYE_DISCARD;
         return CLS_EYE_SPLIT;
-    }
-    if (ni == 1 && nj == 1) {
-        slot->sample = (uint)j0 * ws + (uint)i0;
-        slot->depth_bits = as_uint(centre_value(W));
-        return CLS_LEAF;
     }
     if (lu + lv >= STALL_LEVEL && bound_stalled(patch, it, lu, lv, fmax(xmax - xmin, ymax - ymin), near))
         return CLS_PRECISION;

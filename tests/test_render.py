@@ -291,7 +291,7 @@ def _ground(half_width, size=128):
 
 
 def test_large_ill_conditioned_patch_matches_reference_until_float32_runs_out():
-    # 2e4 units wide from 1 unit away: deep (48 levels) but still within float32: no discards.
+    # 4e4 units wide from 1 unit away: deep (45 levels) but still within float32: no discards.
     scene = _ground(2e4)
     ref = reference.subdivide(scene, 128, 128)
     r = _render(scene)
@@ -326,7 +326,23 @@ def test_magnification_beyond_float32_finishes_and_says_so(teapot, size):
 
 def test_depth_limit_is_counted_like_the_reference_and_warned(teapot):
     ref = reference.subdivide(teapot, 64, 64, max_level=3)
-    with pytest.warns(patchcl.RenderWarning, match="depth limit"):
+    with pytest.warns(patchcl.RenderWarning, match="at the depth limit"):
         r = _render(teapot, width=64, height=64, max_level=3)
     assert r.stats.counts["depth_limit"] == ref.counts["depth_limit"] > 0
     assert np.array_equal(r.alpha == 1, ref.covered)
+
+
+def test_floor_under_a_level_camera_is_complete():
+    # The near plane cuts a large floor far below the frame: the pieces straddling it must be
+    # split until their visible parts separate from the frame (or become leaves), not dropped.
+    s = np.linspace(-2e4, 2e4, 4)
+    floor = np.array([[[x, y, 0.0] for y in s] for x in s])
+    scene = patchcl.scene_from_dict({
+        "image": {"width": 128, "height": 128},
+        "camera": {"eye": [0, 0, 1.7], "look_at": [0, 10, 1.7], "near": 0.01, "fov_y": 60},
+        "objects": [{"patches": [floor.tolist()]}]})
+    ref = reference.subdivide(scene, 128, 128)
+    r = _render(scene)
+    assert r.stats.counts["eye_splits"] > 0 and r.stats.counts["eye_discards"] == 0
+    assert np.array_equal(r.alpha == 1, ref.covered)
+    assert (r.alpha[66:] == 1).all()   # everything below the horizon (row 64) but its own row or two
