@@ -20,8 +20,9 @@ POCL_PLATFORM = "Portable Computing Language"
 # Which defines each kernel file reads (its header comment documents them).
 PROGRAM_DEFINES = {
     "layout": (),
-    "bound_split": ("MAX_LEVEL", "MAX_EYE_SPLITS", "STALL_LEVEL", "ZBUF_ATOMIC64"),
-    "sample": ("ZBUF_ATOMIC64",),
+    "bound_split": ("MAX_LEVEL", "MAX_EYE_SPLITS", "STALL_LEVEL", "LEAF_SIZE", "LEAF_CATMULL", "LEAF_SAMPLES", "REFINE",
+                    "REFINE_TOL", "ZBUF_ATOMIC64"),
+    "sample": ("LEAF_SAMPLES", "ZBUF_ATOMIC64"),
     "shade": ("ZBUF_ATOMIC64", "N_DISTANT", "N_POINT", "HAS_SPECULAR", "TWO_SIDED", "AOV_NORMAL", "AOV_UV"),
 }
 
@@ -29,6 +30,9 @@ PROGRAM_DEFINES = {
 # From this subdivision level on, bound_split.cl checks that bounds still shrink (see there); the
 # teapot at 4096x4096 needs 23 levels, so normal scenes never pay for the check.
 STALL_LEVEL = 24
+
+# With refine on, a sample is a hit where Newton's residual is at most this many samples.
+REFINE_TOL = 1e-3
 
 
 class DeviceError(RuntimeError):
@@ -113,7 +117,8 @@ def _format(value):
     if isinstance(value, bool):
         return str(int(value))
     if isinstance(value, float):
-        return f"{value:.9g}f"
+        text = f"{value:.9g}"
+        return (text if any(c in text for c in ".en") else text + ".0") + "f"
     return str(value)
 
 
@@ -175,19 +180,45 @@ def check_layout(ctx, queue):
 
 
 def kernel_defines(scene, options, atomic64):
-    """The one dict of -D defines that specialises the kernels to a scene and its options."""
+    """The one dict of -D defines that specialises the kernels to a scene and its options.
+    With options.specialise off every feature is compiled in: light counts become kernel arguments
+    (N_DISTANT = N_POINT = -1), specular and both AOVs on (their buffers are then written too)."""
     kinds = [light.kind for light in scene.lights]
     n_lit = kinds.count("distant") + kinds.count("point")
     used = set(int(m) for m in np.unique(scene.patch_material)) if len(scene.patch_material) else set()
+    every = not options.specialise
     return {
         "MAX_LEVEL": options.max_level,
         "MAX_EYE_SPLITS": options.max_eye_splits,
         "STALL_LEVEL": STALL_LEVEL,
+        "LEAF_SIZE": float(options.leaf_size),
+        "LEAF_CATMULL": options.leaf_size >= 1.0,
+        "LEAF_SAMPLES": leaf_samples(options.leaf_size),
+        "REFINE": bool(options.refine),
+        "REFINE_TOL": REFINE_TOL,
         "ZBUF_ATOMIC64": bool(atomic64),
-        "N_DISTANT": kinds.count("distant"),
-        "N_POINT": kinds.count("point"),
-        "HAS_SPECULAR": n_lit > 0 and any(scene.materials[m].ks > 0 for m in used),
+        "N_DISTANT": -1 if every else kinds.count("distant"),
+        "N_POINT": -1 if every else kinds.count("point"),
+        "HAS_SPECULAR": every or (n_lit > 0 and any(scene.materials[m].ks > 0 for m in used)),
         "TWO_SIDED": bool(options.two_sided),
-        "AOV_NORMAL": "normal" in options.aovs,
-        "AOV_UV": "uv" in options.aovs,
+        "AOV_NORMAL": every or "normal" in options.aovs,
+        "AOV_UV": every or "uv" in options.aovs,
     }
+
+
+def error_bound(options):
+    """The largest screen distance, in samples, between a written sample and the projection of the
+    surface point recorded for it that the settings guarantee (for leaves wholly in front of the
+    near plane). With refine: Newton's acceptance tolerance. Without: the diagonal of the largest
+    leaf bound, since both the sample and the leaf's centre lie in that box; a bound holding one
+    sample (Catmull's test, leaf_size >= 1) is less than 2 samples wide."""
+    if options.refine:
+        return REFINE_TOL
+    t = float(options.leaf_size)
+    return 2.0**0.5 * (max(t, 2.0) if t >= 1.0 else t)
+
+
+def leaf_samples(leaf_size):
+    """Most samples one leaf writes: a bound at most t wide holds floor(t) + 1 sample columns,
+    and Catmull's one-sample leaves (t >= 1) hold one."""
+    return (int(leaf_size) + 1) ** 2

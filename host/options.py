@@ -4,6 +4,7 @@ from dataclasses import dataclass, field, fields
 
 AOV_NAMES = ("normal", "uv")
 ZBUFFER_MODES = ("auto", "atomic64", "two-pass")
+MIN_LEAF_SIZE, MAX_LEAF_SIZE = 1.0 / 64, 16.0  # samples; a leaf writes at most (MAX_LEAF_SIZE + 1)^2 samples
 MAX_BUDGET_MIB = 2**24  # 16 TiB: beyond any device; the pool is capped by the device's allocation limit
 
 
@@ -19,6 +20,12 @@ class RenderOptions:
                                     "'patchcl devices'), or a piece of the platform or device name; "
                                     "default: PYOPENCL_CTX if set, else PoCL's CPU device", type=str)
     aovs: tuple = _opt((), "extra outputs, comma-separated: normal (N.x N.y N.z), uv (patch u v)")
+    leaf_size: float = _opt(1.0, "leaf test: subdivide until a subpatch's screen bound is at most this many "
+                                 "samples wide (1 = Catmull's test: a bound holding one sample is a leaf "
+                                 "too); a leaf writes every sample its bound holds", type=float)
+    refine: bool = _opt(False, "Newton refinement at each leaf: solve for the (u, v) that projects exactly "
+                               "onto each sample, for exact depth, normal and (u, v), and an in/out decision "
+                               "at silhouettes")
     budget_mib: float = _opt(256.0, "device memory for the subdivision worklist, in MiB; larger "
                                     "work is done in chunks, depth first", type=float)
     work_group_size: int = _opt(64, "work-group size of the subdivision kernels", type=int)
@@ -32,6 +39,8 @@ class RenderOptions:
                                                "subpatches than this per sample (a runaway view)", type=int)
     two_sided: bool = _opt(True, "shade both sides of a surface (turn the normal to the viewer)")
     progress: bool = _opt(False, "print progress of the subdivision to stderr")
+    specialise: bool = _opt(True, "build the kernels with only the features the scene and options use; "
+                                  "off: every feature compiled in (for benchmarks)")
 
     def validated(self):
         """A copy with aovs as a tuple of known names; ValueError naming the option otherwise."""
@@ -53,6 +62,10 @@ class RenderOptions:
         if isinstance(self.budget_mib, bool) or not (isinstance(self.budget_mib, (int, float))
                                                      and 0 < self.budget_mib <= MAX_BUDGET_MIB):
             raise ValueError(f"budget_mib: expected a number in (0, {MAX_BUDGET_MIB}], got {self.budget_mib!r}")
+        if isinstance(self.leaf_size, bool) or not (isinstance(self.leaf_size, (int, float))
+                                                    and MIN_LEAF_SIZE <= self.leaf_size <= MAX_LEAF_SIZE):
+            raise ValueError(f"leaf_size: expected a number in [{MIN_LEAF_SIZE}, {MAX_LEAF_SIZE}] samples, "
+                             f"got {self.leaf_size!r}")
         if self.zbuffer not in ZBUFFER_MODES:
             raise ValueError(f"zbuffer: expected one of {', '.join(ZBUFFER_MODES)}, got {self.zbuffer!r}")
         if not (isinstance(self.max_level, int) and 1 <= self.max_level <= 30):

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .camera import make_view
-from .device import STALL_LEVEL
+from .device import REFINE_TOL, STALL_LEVEL
 from .records import STAT_NAMES, item_hash
 
 
@@ -72,20 +72,56 @@ class ReferenceFrame:
     u0: np.ndarray        # (H, W) the winning leaf's integer rectangle
     v0: np.ndarray
     levels: np.ndarray    # packed (lu, lv, eye splits) as in records.h
+    s: np.ndarray         # (H, W) the hit's parameter in the leaf's rectangle: 0.5 = its centre
+    t: np.ndarray
     counts: dict          # STAT_NAMES -> count
     items_per_level: list
+    samples_written: int = 0
+    samples_rejected: int = 0
 
     @property
     def covered(self):
         return np.isfinite(self.depth)
 
     def uv(self):
-        """(H, W, 2) leaf parameter centres (u, v)."""
+        """(H, W, 2) the hits' (u, v): (u0 + s) 2^-lu, (v0 + t) 2^-lv."""
         lu, lv = self.levels & 0xFF, (self.levels >> 8) & 0xFF
-        return np.stack([(self.u0 + 0.5) * 2.0**-lu, (self.v0 + 0.5) * 2.0**-lv], -1)
+        return np.stack([(self.u0 + self.s) * 2.0**-lu, (self.v0 + self.t) * 2.0**-lv], -1)
 
 
-def subdivide(scene, width, height, max_level=30, max_eye_splits=48):
+def _bicubic(c, s, t):
+    """Values and partials (f, f_s, f_t) of bicubic components c (N, 16) at (s, t) (N,)."""
+    Bs, Bt = _bernstein(s), _bernstein(t)
+    Ds, Dt = _bernstein_d(s), _bernstein_d(t)
+    c = c.reshape(-1, 4, 4)
+    return (np.einsum("ni,nj,nij->n", Bs, Bt, c), np.einsum("ni,nj,nij->n", Ds, Bt, c),
+            np.einsum("ni,nj,nij->n", Bs, Dt, c))
+
+
+def refine_samples(X, Y, W, sx, sy, near, iterations=12, margin=0.5):
+    """Newton on the leaf nets (X, Y, W: (N, 16)) for the (s, t) projecting onto samples (sx, sy)
+    (bound_split.cl: refine_sample). Returns (hit, s, t, depth, residual in samples)."""
+    F, G = X - sx[:, None] * W, Y - sy[:, None] * W
+    a, b = np.full(len(X), 0.5), np.full(len(X), 0.5)
+    live = np.ones(len(X), dtype=bool)
+    for _ in range(iterations):
+        f, fs, ft = _bicubic(F, a, b)
+        g, gs, gt = _bicubic(G, a, b)
+        det = fs * gt - ft * gs
+        live &= np.abs(det) > 0
+        with np.errstate(divide="ignore", invalid="ignore"):
+            da = np.where(live, (f * gt - g * ft) / det, 0.0)
+            db = np.where(live, (g * fs - f * gs) / det, 0.0)
+        a, b = np.clip(a - da, -1.0, 2.0), np.clip(b - db, -1.0, 2.0)
+        live &= np.abs(da) + np.abs(db) >= 1e-4
+    f, g, w = _bicubic(F, a, b)[0], _bicubic(G, a, b)[0], _bicubic(W, a, b)[0]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        err = np.hypot(f, g) / w
+    hit = (w > near) & (err <= REFINE_TOL) & (a >= -margin) & (a <= 1 + margin) & (b >= -margin) & (b <= 1 + margin)
+    return hit, a, b, w, err
+
+
+def subdivide(scene, width, height, max_level=30, max_eye_splits=48, leaf_size=1.0, refine=False):
     """Catmull subdivision of the scene into a z-buffer (kernels/bound_split.cl + sample.cl)."""
     view = make_view(scene.camera, width, height)
     clip = clip_points(scene.patches, view)
@@ -96,6 +132,7 @@ def subdivide(scene, width, height, max_level=30, max_eye_splits=48):
     lu = np.zeros_like(patch); lv = np.zeros_like(patch); eye = np.zeros_like(patch)
     leaves = []
     items_per_level = []
+    rejected = 0
     while len(patch):
         items_per_level.append(len(patch))
         sub = _restrict(clip[patch], u0, lu, v0, lv)
@@ -123,7 +160,8 @@ def subdivide(scene, width, height, max_level=30, max_eye_splits=48):
         ni, nj = np.maximum(i1 - i0 + 1, 0), np.maximum(j1 - j0 + 1, 0)
         cls[todo & ((ni == 0) | (nj == 0))] = 1
         todo &= cls == -1
-        leaf = todo & (ni == 1) & (nj == 1)
+        size = np.maximum(xmax - xmin, ymax - ymin)
+        leaf = todo & ((size <= leaf_size) | ((leaf_size >= 1) & (ni == 1) & (nj == 1)))
         cls[leaf] = 0
         todo &= ~leaf
         eye_cases = todo & straddle
@@ -135,11 +173,10 @@ def subdivide(scene, width, height, max_level=30, max_eye_splits=48):
         split = todo & ~straddle
         deep = np.flatnonzero(split & (lu + lv >= STALL_LEVEL))
         if len(deep):
-            size = np.maximum(xmax - xmin, ymax - ymin)[deep]
             du = np.where(lv[deep] == 0, 2, np.minimum(lu[deep], 1))
             dv = 2 - du
             up = _box_size(clip[patch[deep]], u0[deep] >> du, lu[deep] - du, v0[deep] >> dv, lv[deep] - dv, near)
-            stalled = deep[~(size <= 0.9 * up)]
+            stalled = deep[~(size[deep] <= 0.9 * up)]
             cls[stalled] = 8
             split[stalled] = False
 
@@ -157,13 +194,28 @@ def subdivide(scene, width, height, max_level=30, max_eye_splits=48):
         for k, name in enumerate(STAT_NAMES[:9]):
             counts[name] += int((cls == k).sum())
         if leaf.any():
-            b = np.full(4, 1.0) * np.array([1, 3, 3, 1]) / 8.0
-            centre = np.maximum(np.einsum("p,q,npq->n", b, b, W[leaf].reshape(-1, 4, 4)),
-                                np.nextafter(np.float32(near), np.float32(np.inf)))
+            # Each leaf writes every sample its bound holds (usually one).
+            k = np.flatnonzero(leaf)
+            n_i, n_j = ni[k].astype(np.int64), nj[k].astype(np.int64)
+            rep = np.repeat(np.arange(len(k)), n_i * n_j)
+            pos = np.arange(len(rep)) - np.repeat(np.cumsum(n_i * n_j) - n_i * n_j, n_i * n_j)
+            col = i0[k][rep].astype(np.int64) + pos % n_i[rep]
+            row = j0[k][rep].astype(np.int64) + pos // n_i[rep]
+            kk = k[rep]
+            if refine:
+                hit, s_, t_, depth, _ = refine_samples(X[kk], Y[kk], W[kk], col + 0.5, row + 0.5, near)
+                hit &= (u0[kk] + s_ >= 0) & (u0[kk] + s_ <= 2.0**lu[kk]) & (v0[kk] + t_ >= 0) & (v0[kk] + t_ <= 2.0**lv[kk])
+                rejected += int((~hit).sum())
+                kk, col, row, s_, t_, depth = kk[hit], col[hit], row[hit], s_[hit], t_[hit], depth[hit]
+            else:
+                b = np.array([1, 3, 3, 1]) / 8.0
+                depth = np.maximum(np.einsum("p,q,npq->n", b, b, W[kk].reshape(-1, 4, 4)),
+                                   np.nextafter(np.float32(near), np.float32(np.inf)))
+                s_ = t_ = np.full(len(kk), 0.5)
             levels = lu | (lv << 8) | (eye << 16)
-            leaves.append(dict(sample=(j0[leaf] * width + i0[leaf]).astype(np.int64), depth=centre,
-                               hash=item_hash(patch[leaf], u0[leaf], v0[leaf], levels[leaf]).astype(np.int64),
-                               patch=patch[leaf], u0=u0[leaf], v0=v0[leaf], levels=levels[leaf]))
+            leaves.append(dict(sample=row * width + col, depth=depth,
+                               hash=item_hash(patch[kk], u0[kk], v0[kk], levels[kk]).astype(np.int64),
+                               patch=patch[kk], u0=u0[kk], v0=v0[kk], levels=levels[kk], s=s_, t=t_))
 
         go = (cls == 4) | (cls == 5)
         gu = go & along_u
@@ -177,18 +229,20 @@ def subdivide(scene, width, height, max_level=30, max_eye_splits=48):
 
     n = width * height
     frame = ReferenceFrame(depth=np.full(n, np.inf), patch=np.full(n, -1), u0=np.zeros(n, np.int64),
-                           v0=np.zeros(n, np.int64), levels=np.zeros(n, np.int64), counts=counts,
-                           items_per_level=items_per_level)
+                           v0=np.zeros(n, np.int64), levels=np.zeros(n, np.int64), s=np.zeros(n),
+                           t=np.zeros(n), counts=counts, items_per_level=items_per_level,
+                           samples_rejected=rejected)
     if leaves:
         L = {k: np.concatenate([d[k] for d in leaves]) for k in leaves[0]}
+        frame.samples_written = len(L["sample"])
         order = np.lexsort((L["hash"], L["depth"], L["sample"]))
         s = L["sample"][order]
         first = np.ones(len(s), dtype=bool)
         first[1:] = s[1:] != s[:-1]
         win = order[first]
-        for name in ("depth", "patch", "u0", "v0", "levels"):
+        for name in ("depth", "patch", "u0", "v0", "levels", "s", "t"):
             getattr(frame, name)[L["sample"][win]] = L[name][win]
-    for name in ("depth", "patch", "u0", "v0", "levels"):
+    for name in ("depth", "patch", "u0", "v0", "levels", "s", "t"):
         setattr(frame, name, getattr(frame, name).reshape(height, width))
     return frame
 
@@ -196,6 +250,11 @@ def subdivide(scene, width, height, max_level=30, max_eye_splits=48):
 def _bernstein(t):
     s = 1 - t
     return np.stack([s**3, 3 * t * s * s, 3 * t * t * s, t**3], -1)
+
+
+def _bernstein_d(t):
+    s = 1 - t
+    return np.stack([-3 * s * s, 3 * s * (s - 2 * t), 3 * t * (2 * s - t), 3 * t * t], -1)
 
 
 def _bernstein2(t):

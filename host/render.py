@@ -17,7 +17,7 @@ from . import device as devmod
 from .camera import make_view
 from .options import RenderOptions
 from .patches import to_clip, to_world
-from .records import ZBUF_EMPTY, WORK_ITEM
+from .records import HIT_RECORD
 from .shade import shade
 from .subdivide import RenderError, subdivide
 
@@ -46,6 +46,10 @@ class RenderStats:
     peak_worklist_bytes: int
     budget_bytes: int
     covered_pixels: int
+    samples_written: int                  # leaf samples written into the z-buffer (overdraw included)
+    samples_rejected: int                 # refine: samples in a leaf's bound its surface misses
+    error_bound_px: float                 # guaranteed sample-to-surface distance (device.error_bound)
+    max_error_px: float                   # the largest such distance measured over written samples
 
     @property
     def leaves(self):
@@ -63,7 +67,11 @@ class RenderStats:
         lines.append(f"  {'host+other':<12} {'':>8} {self.total_ms - sum(self.stage_ms.values()):>12.3f}")
         lines.append("subpatches per level: " + " ".join(str(n) for n in self.items_per_level))
         c = self.counts
-        lines += [f"leaves       {c['leaves']} (samples written), {self.covered_pixels} pixels covered",
+        lines += [f"leaves       {c['leaves']}, {self.samples_written} samples written"
+                  + (f", {self.samples_rejected} rejected by refinement" if self.samples_rejected else "")
+                  + f", {self.covered_pixels} pixels covered",
+                  f"error        written sample to its surface point: at most {self.error_bound_px:.3g} px "
+                  f"guaranteed by the settings, {self.max_error_px:.3g} px measured",
                   f"splits       {c['splits']} screen, {c['eye_splits']} at the near plane",
                   f"culled       {c['offscreen']} off screen, {c['behind_eye']} behind the eye, "
                   f"{c['empty']} holding no sample",
@@ -116,9 +124,9 @@ def render(scene, options=None):
         raise RenderError(f"camera.near {scene.camera.near:g} is beyond float32 range")
     dev = devmod.select_device(options.device)
     n = width * height
-    frame_bytes = n * (8 + WORK_ITEM.itemsize + 16 + 4 + 12 * (len(options.aovs)))
+    frame_bytes = n * (8 + HIT_RECORD.itemsize + 16 + 4 + 12 * (len(options.aovs)))
     limit = min(dev.global_mem_size * MAX_FRAME_BYTES_FRACTION, dev.max_mem_alloc_size * 4)
-    if frame_bytes > limit or n * WORK_ITEM.itemsize > dev.max_mem_alloc_size or n >= 2**32:
+    if frame_bytes > limit or n * HIT_RECORD.itemsize > dev.max_mem_alloc_size or n >= 2**32:
         raise RenderError(f"a {width}x{height} image needs {frame_bytes / 2**30:.2f} GiB of frame buffers; "
                           f"{devmod.describe(dev)} allows {limit / 2**30:.2f} GiB")
     atomic64 = _zbuffer_mode(dev, options)
@@ -143,7 +151,7 @@ def render(scene, options=None):
     if len(clip_np):
         events.append(("upload", cl.enqueue_copy(queue, clip_g, clip_np, is_blocking=False)))
     zbuf_g = cl.Buffer(ctx, mf.READ_WRITE, 8 * n)
-    zrec_g = cl.Buffer(ctx, mf.READ_WRITE, WORK_ITEM.itemsize * n)
+    zrec_g = cl.Buffer(ctx, mf.READ_WRITE, HIT_RECORD.itemsize * n)
     events.append(("clear", cl.enqueue_fill_buffer(queue, zbuf_g, np.uint8(0xFF), 0, 8 * n)))
 
     sub = subdivide(queue, programs, clip_g, len(clip_np), width, height, view.near,
@@ -162,7 +170,9 @@ def render(scene, options=None):
         zbuffer="atomic64" if atomic64 else "two-pass", defines=defines, stage_ms=stage_ms,
         launches=launches, build_ms=build_ms, total_ms=total_ms, items_per_level=sub.items_per_level,
         counts=sub.counts, chunks=sub.chunks, peak_worklist_bytes=sub.peak_bytes,
-        budget_bytes=sub.bytes_budget, covered_pixels=int(np.count_nonzero(rgba[..., 3])))
+        budget_bytes=sub.bytes_budget, covered_pixels=int(np.count_nonzero(rgba[..., 3])),
+        samples_written=sub.samples_written, samples_rejected=sub.samples_rejected,
+        error_bound_px=devmod.error_bound(options), max_error_px=sub.max_error_samples)
     c = sub.counts
     if c["depth_limit"] + c["precision_limit"] + c["eye_discards"]:
         warnings.warn(f"subpatches whose bounds still held several samples were discarded, so the image "

@@ -66,7 +66,8 @@ def shade(queue, program, defines, zbuf_g, zrec_g, world_np, patch_material, sce
     ly = max(1, min(4, kmax // lx))
     events.append(("shade", program.shade(
         queue, (-(-w // lx) * lx, -(-h // ly) * ly), (lx, ly), zbuf_g, zrec_g, world_g, material_g, materials_g, lights_g,
-        ambient, background, np.uint32(w), np.uint32(h), *buffers.values())))
+        np.int32(sum(l.kind == "distant" for l in scene.lights)),
+        np.int32(sum(l.kind == "point" for l in scene.lights)), ambient, background, np.uint32(w), np.uint32(h), *buffers.values())))
     result = {}
     for name, shape in outputs.items():
         result[name] = np.empty((h, w) + shape, dtype=np.float32)

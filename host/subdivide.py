@@ -15,7 +15,8 @@ import time
 import numpy as np
 import pyopencl as cl
 
-from .records import LEAF_SLOT, STAT_NAMES, WORK_ITEM
+from .device import leaf_samples
+from .records import EXTRA_STATS, LEAF_SLOT, STAT_NAMES, WORK_ITEM
 
 PROGRESS_SECONDS = 0.5  # --progress prints at most this often
 MIN_BUDGET_ITEMS = 4096  # the smallest pool worth launching kernels for
@@ -34,6 +35,9 @@ class BudgetError(RenderError):
 class SubdivisionStats:
     items_per_level: list = field(default_factory=list)   # subpatches processed at each level
     counts: dict = field(default_factory=dict)            # STAT_NAMES -> count
+    samples_written: int = 0                              # leaf samples written into the z-buffer
+    samples_rejected: int = 0                             # refine: samples a leaf's surface misses
+    max_error_samples: float = 0.0                        # largest sample-to-surface-point distance
     chunks: int = 0
     peak_items: int = 0
     pool_capacity: int = 0
@@ -46,13 +50,16 @@ def _round_up(n, m):
     return (n + m - 1) // m * m
 
 
-def schedule(budget_bytes, max_alloc, n_patches, max_level):
-    """(pool capacity, chunk size K) for a budget: 16 bytes per pool item plus an 8-byte leaf slot
-    per chunk item; the pool at most what one device allocation and a uint index hold."""
+def schedule(budget_bytes, max_alloc, n_patches, max_level, slots_per_item=1):
+    """(pool capacity, chunk size K) for a budget: 16 bytes per pool item plus slots_per_item
+    16-byte leaf slots per chunk item; the pool at most what one device allocation and a uint
+    index hold."""
     depth = 2 * max_level + 4
-    capacity = int(budget_bytes) * depth // (WORK_ITEM.itemsize * depth + LEAF_SLOT.itemsize)
+    slot_bytes = slots_per_item * LEAF_SLOT.itemsize
+    capacity = int(budget_bytes) * depth // (WORK_ITEM.itemsize * depth + slot_bytes)
     capacity = min(capacity, max_alloc // WORK_ITEM.itemsize, 2**31)
-    return capacity, (capacity - n_patches) // depth
+    chunk = (capacity - n_patches) // depth
+    return capacity, min(chunk, max_alloc // slot_bytes)
 
 
 def subdivide(queue, programs, clip_g, n_patches, ws, hs, near, zbuf_g, zrec_g, options):
@@ -61,10 +68,11 @@ def subdivide(queue, programs, clip_g, n_patches, ws, hs, near, zbuf_g, zrec_g, 
     Returns SubdivisionStats. Raises BudgetError if the budget holds less than the work needs."""
     ctx = queue.context
     stats = SubdivisionStats(bytes_budget=int(options.budget_mib * 2**20))
+    slots_per_item = leaf_samples(options.leaf_size)
     capacity, max_chunk = schedule(stats.bytes_budget, ctx.devices[0].max_mem_alloc_size, n_patches,
-                                   options.max_level)
+                                   options.max_level, slots_per_item)
     if capacity < MIN_BUDGET_ITEMS + n_patches or max_chunk < 1:
-        need = (MIN_BUDGET_ITEMS + n_patches) * (WORK_ITEM.itemsize + LEAF_SLOT.itemsize)
+        need = (MIN_BUDGET_ITEMS + n_patches) * (WORK_ITEM.itemsize + slots_per_item * LEAF_SLOT.itemsize)
         raise BudgetError(f"budget_mib {options.budget_mib:g} is too small for {n_patches} patches: "
                           f"use at least {need / 2**20:.3f}")
     # Subdivision that examines more subpatches than this has lost its way (bounds that float32
@@ -78,10 +86,11 @@ def subdivide(queue, programs, clip_g, n_patches, ws, hs, near, zbuf_g, zrec_g, 
 
     mf = cl.mem_flags
     pool_g = cl.Buffer(ctx, mf.READ_WRITE, capacity * WORK_ITEM.itemsize)
-    slots_g = cl.Buffer(ctx, mf.READ_WRITE, max(1, max_chunk) * LEAF_SLOT.itemsize)
+    slots_g = cl.Buffer(ctx, mf.READ_WRITE, max(1, max_chunk) * slots_per_item * LEAF_SLOT.itemsize)
     top_g = cl.Buffer(ctx, mf.READ_WRITE, 4)
-    stats_g = cl.Buffer(ctx, mf.READ_WRITE, 4 * len(STAT_NAMES))
-    cl.enqueue_fill_buffer(queue, stats_g, np.uint32(0), 0, 4 * len(STAT_NAMES))
+    n_stats = len(STAT_NAMES) + len(EXTRA_STATS)
+    stats_g = cl.Buffer(ctx, mf.READ_WRITE, 4 * n_stats)
+    cl.enqueue_fill_buffer(queue, stats_g, np.uint32(0), 0, 4 * n_stats)
 
     roots = np.zeros(n_patches, dtype=WORK_ITEM)
     roots["patch"] = np.arange(n_patches, dtype=np.uint32)
@@ -148,8 +157,12 @@ def subdivide(queue, programs, clip_g, n_patches, ws, hs, near, zbuf_g, zrec_g, 
         if children:
             segments.append((first, children, level + 1))
 
-    counts = np.empty(len(STAT_NAMES), dtype=np.uint32)
+    counts = np.empty(n_stats, dtype=np.uint32)
     cl.enqueue_copy(queue, counts, stats_g)
     stats.counts = dict(zip(STAT_NAMES, (int(c) for c in counts)))
-    stats.peak_bytes = stats.peak_items * item + max_chunk * LEAF_SLOT.itemsize
+    extra = dict(zip(EXTRA_STATS, counts[len(STAT_NAMES):]))
+    stats.samples_written = int(extra["samples_written"])
+    stats.samples_rejected = int(extra["samples_rejected"])
+    stats.max_error_samples = float(extra["max_error_bits"].view(np.float32))
+    stats.peak_bytes = stats.peak_items * item + max_chunk * slots_per_item * LEAF_SLOT.itemsize
     return stats

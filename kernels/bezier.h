@@ -43,6 +43,27 @@ inline void bernstein3(float t, float B[4])
     B[0] = s * s * s; B[1] = 3.0f * t * s * s; B[2] = 3.0f * t * t * s; B[3] = t * t * t;
 }
 
+/* The cubic Bernstein basis and its derivative at t. */
+inline void bernstein3_d(float t, float B[4], float D[4])
+{
+    float s = 1.0f - t;
+    B[0] = s * s * s; B[1] = 3.0f * t * s * s; B[2] = 3.0f * t * t * s; B[3] = t * t * t;
+    D[0] = -3.0f * s * s; D[1] = 3.0f * s * (s - 2.0f * t); D[2] = 3.0f * t * (2.0f * s - t); D[3] = 3.0f * t * t;
+}
+
+/* A component's value and its partial derivatives at the point whose bases are (Bs, Ds) x (Bt, Dt). */
+inline float3 value_and_partials(const float c[16], const float Bs[4], const float Ds[4],
+                                 const float Bt[4], const float Dt[4])
+{
+    float3 r = (float3)(0.0f);
+    for (int i = 0; i < 4; ++i) {
+        float a = Bt[0] * c[4 * i] + Bt[1] * c[4 * i + 1] + Bt[2] * c[4 * i + 2] + Bt[3] * c[4 * i + 3];
+        float b = Dt[0] * c[4 * i] + Dt[1] * c[4 * i + 1] + Dt[2] * c[4 * i + 2] + Dt[3] * c[4 * i + 3];
+        r += (float3)(Bs[i] * a, Ds[i] * a, Bs[i] * b);
+    }
+    return r;
+}
+
 inline void bernstein2(float t, float B[3])
 {
     float s = 1.0f - t;

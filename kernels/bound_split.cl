@@ -9,12 +9,19 @@
      STALL_LEVEL     uint  from this level (lu + lv) on, a subpatch about to split is checked
                            against the rectangle two levels up: a bound that no longer shrinks has
                            reached float32 rounding and the subpatch is discarded (counted)
+     LEAF_SIZE       float the leaf test: a bound at most this many samples wide is a leaf
+     LEAF_CATMULL    0|1   so is a bound holding one sample (Catmull's test; on where LEAF_SIZE >= 1)
+     LEAF_SAMPLES    uint  most samples one leaf writes (host/device.py: leaf_samples)
+     REFINE          0|1   1: each sample of a leaf is solved for by Newton (refine_sample), giving
+                           its exact depth and (u, v), and is written only where the surface
+                           reaches it; 0: every sample in the bound gets the leaf's centre
+     REFINE_TOL      float REFINE: a Newton residual at most this many samples is a hit
      ZBUF_ATOMIC64   0|1   see zbuffer.h
 
    The bound: with every control point in front of the near plane (w > near) the patch lies in the
    convex hull of its projected control points, so their box holds the subpatch's screen image.
    A subpatch straddling the near plane is bounded by the part of its hull in front of the plane.
-   Samples sit at (i + 0.5, j + 0.5) in sample units; a box that holds one sample point makes a leaf. */
+   Samples sit at (i + 0.5, j + 0.5) in sample units. */
 #include "records.h"
 #include "bezier.h"
 #include "zbuffer.h"
@@ -83,11 +90,13 @@ inline int bound_stalled(__global const clip_patch* patch, work_item it, uint lu
     return !(size <= 0.9f * up);
 }
 
+/* The samples a leaf's bound holds: columns [i0, i0 + ni), rows [j0, j0 + nj). */
+typedef struct { int i0, j0, ni, nj; } sample_box;
+
 inline int classify(__global const clip_patch* patch, work_item it, uint ws, uint hs, float near,
-                    leaf_slot* slot, int* along_u)
+                    float X[16], float Y[16], float W[16], sample_box* box, int* along_u)
 {
     uint lu = LEVEL_U(it.levels), lv = LEVEL_V(it.levels);
-    float X[16], Y[16], W[16];
     subpatch(patch, it.u0, lu, it.v0, lv, X, Y, W);
 
     float wmin = W[0], wmax = W[0];
@@ -123,17 +132,18 @@ inline int classify(__global const clip_patch* patch, work_item it, uint ws, uin
     }
     if (xmax < 0.0f || ymax < 0.0f || xmin > (float)ws || ymin > (float)hs)
         return CLS_OFFSCREEN;
-    int i0, j0;
-    int ni = samples_in(xmin, xmax, ws, &i0);
-    int nj = samples_in(ymin, ymax, hs, &j0);
+    int ni = samples_in(xmin, xmax, ws, &box->i0);
+    int nj = samples_in(ymin, ymax, hs, &box->j0);
+    box->ni = ni; box->nj = nj;
     if (ni == 0 || nj == 0)
         return CLS_EMPTY;
-    if (ni == 1 && nj == 1) {
-        /* A leaf; one straddling the near plane writes a depth kept in front of it. */
-        slot->sample = (uint)j0 * ws + (uint)i0;
-        slot->depth_bits = as_uint(fmax(centre_value(W), nextafter(near, INFINITY)));
+    float size = fmax(xmax - xmin, ymax - ymin);
+    if (size <= LEAF_SIZE)
         return CLS_LEAF;
-    }
+#if LEAF_CATMULL
+    if (ni == 1 && nj == 1)
+        return CLS_LEAF;
+#endif
     if (straddles) {
         /* Its visible part holds several samples: split, alternately in u and v. */
         *along_u = lu <= lv ? lu < MAX_LEVEL : lv >= MAX_LEVEL;
@@ -141,7 +151,7 @@ inline int classify(__global const clip_patch* patch, work_item it, uint ws, uin
             return CLS_EYE_DISCARD;
         return CLS_EYE_SPLIT;
     }
-    if (lu + lv >= STALL_LEVEL && bound_stalled(patch, it, lu, lv, fmax(xmax - xmin, ymax - ymin), near))
+    if (lu + lv >= STALL_LEVEL && bound_stalled(patch, it, lu, lv, size, near))
         return CLS_PRECISION;
     int u = split_along_u(x, y);
     if (u ? lu >= MAX_LEVEL : lv >= MAX_LEVEL)
@@ -152,19 +162,102 @@ inline int classify(__global const clip_patch* patch, work_item it, uint ws, uin
     return CLS_SPLIT;
 }
 
+#define REFINE_ITERATIONS 12
+#define REFINE_MARGIN 0.5f   /* a root this far outside the leaf's rectangle still counts (its
+                                neighbour, whose bound also holds the sample, finds it too) */
+
+/* Newton on (s, t) in the leaf's rectangle for the surface point that projects onto the sample
+   (sx, sy): the zero of F = X - sx W, G = Y - sy W, both bicubic in the leaf's own control points.
+   Returns 1 with the depth W(s, t) and the residual in samples where it converged onto the part
+   of the patch in front of the near plane, else 0. */
+inline int refine_sample(const float X[16], const float Y[16], const float W[16], float sx, float sy,
+                         float near, float* s, float* t, float* depth, float* err)
+{
+    float F[16], G[16];
+    for (int k = 0; k < 16; ++k) { F[k] = X[k] - sx * W[k]; G[k] = Y[k] - sy * W[k]; }
+    float a = 0.5f, b = 0.5f, Bs[4], Ds[4], Bt[4], Dt[4];
+    float3 f, g;
+    for (int n = 0; n < REFINE_ITERATIONS; ++n) {
+        bernstein3_d(a, Bs, Ds); bernstein3_d(b, Bt, Dt);
+        f = value_and_partials(F, Bs, Ds, Bt, Dt);
+        g = value_and_partials(G, Bs, Ds, Bt, Dt);
+        float det = f.y * g.z - f.z * g.y;
+        if (!(fabs(det) > 0.0f)) break;
+        float da = (f.x * g.z - g.x * f.z) / det, db = (g.x * f.y - f.x * g.y) / det;
+        a = clamp(a - da, -1.0f, 2.0f);
+        b = clamp(b - db, -1.0f, 2.0f);
+        if (fabs(da) + fabs(db) < 1e-4f) break;  /* the next step would be below float32 rounding */
+    }
+    bernstein3(a, Bs); bernstein3(b, Bt);
+    float w = 0.0f, fx = 0.0f, gx = 0.0f;
+    for (int i = 0; i < 4; ++i)
+        for (int j = 0; j < 4; ++j) {
+            float c = Bs[i] * Bt[j];
+            w += c * W[4 * i + j]; fx += c * F[4 * i + j]; gx += c * G[4 * i + j];
+        }
+    *s = a; *t = b; *depth = w;
+    *err = sqrt(fx * fx + gx * gx) / w;
+    return w > near && *err <= REFINE_TOL && a >= -REFINE_MARGIN && a <= 1.0f + REFINE_MARGIN
+        && b >= -REFINE_MARGIN && b <= 1.0f + REFINE_MARGIN;
+}
+
+/* Write a leaf's samples into the z-buffer and its slots; returns the samples written. */
+inline uint write_leaf(const float X[16], const float Y[16], const float W[16], sample_box box,
+                       work_item it, uint ws, float near, __global ulong* zbuf,
+                       __global leaf_slot* slots, uint* rejected, float* max_err)
+{
+    uint payload = item_hash(it.patch, it.u0, it.v0, it.levels);
+    uint lu = LEVEL_U(it.levels), lv = LEVEL_V(it.levels);
+    uint n = 0u;
+#if !REFINE
+    /* Every sample gets the leaf's parameter centre; one straddling the near plane a depth kept in
+       front of it. */
+    float wc = centre_value(W);
+    uint depth_bits = as_uint(fmax(wc, nextafter(near, INFINITY)));
+    float xc = centre_value(X) / wc, yc = centre_value(Y) / wc;
+#endif
+    for (int b = 0; b < box.nj; ++b)
+        for (int a = 0; a < box.ni; ++a) {
+            uint i = (uint)(box.i0 + a), j = (uint)(box.j0 + b);
+            float sx = (float)i + 0.5f, sy = (float)j + 0.5f;
+            leaf_slot slot;
+            slot.sample = j * ws + i;
+#if REFINE
+            float depth, err;
+            if (!refine_sample(X, Y, W, sx, sy, near, &slot.s, &slot.t, &depth, &err)
+                || (float)it.u0 + slot.s < 0.0f || (float)it.u0 + slot.s > ldexp(1.0f, (int)lu)
+                || (float)it.v0 + slot.t < 0.0f || (float)it.v0 + slot.t > ldexp(1.0f, (int)lv)) {
+                ++*rejected;
+                continue;
+            }
+            slot.depth_bits = as_uint(depth);
+#else
+            float err = wc > near ? hypot(xc - sx, yc - sy) : INFINITY;
+            slot.depth_bits = depth_bits;
+            slot.s = slot.t = 0.5f;
+#endif
+            *max_err = fmax(*max_err, err);
+            zbuffer_write(zbuf, slot.sample, slot.depth_bits, payload);
+            slots[n++] = slot;
+        }
+    if (n < LEAF_SAMPLES)
+        slots[n].sample = NO_SAMPLE;
+    return n;
+}
+
 __kernel void bound_split(
     __global const clip_patch* patches,  /* in: every patch, raster-homogeneous */
     __global work_item* pool,            /* in: items [first, first + count); out: children at *top */
     uint first, uint count,
     __global uint* top,                  /* in/out: first free pool index (children are appended) */
     uint capacity,                       /* pool size in items */
-    __global leaf_slot* slots,           /* out: slots[i] = what item first + i wrote */
+    __global leaf_slot* slots,           /* out: slots[LEAF_SAMPLES * i ...]: what item first + i wrote */
     __global ulong* zbuf,                /* in/out: the z-buffer, ws * hs keys */
     __global uint* stats,                /* in/out: NSTATS counters */
     uint ws, uint hs,                    /* sample grid */
     float near)
 {
-    __local uint lstats[NSTATS];
+    __local uint lstats[NSTATS];  /* class counters, samples written and rejected, max error bits */
     __local uint lchildren, lbase;
     uint lid = get_local_id(0), i = get_global_id(0);
     if (lid == 0) {
@@ -178,11 +271,20 @@ __kernel void bound_split(
     uint my = 0u;
     if (i < count) {
         it = pool[first + i];
-        leaf_slot slot = {NO_SAMPLE, 0u};
-        cls = classify(patches + it.patch, it, ws, hs, near, &slot, &along_u);
-        if (cls == CLS_LEAF)
-            zbuffer_write(zbuf, slot.sample, slot.depth_bits, item_hash(it.patch, it.u0, it.v0, it.levels));
-        slots[i] = slot;
+        float X[16], Y[16], W[16];
+        sample_box box;
+        cls = classify(patches + it.patch, it, ws, hs, near, X, Y, W, &box, &along_u);
+        __global leaf_slot* mine = slots + (size_t)LEAF_SAMPLES * i;
+        if (cls == CLS_LEAF) {
+            uint rejected = 0u;
+            float max_err = 0.0f;
+            uint n = write_leaf(X, Y, W, box, it, ws, near, zbuf, mine, &rejected, &max_err);
+            if (n) atomic_add(&lstats[STAT_SAMPLES], n);
+            if (rejected) atomic_add(&lstats[STAT_REJECTED], rejected);
+            if (n) atomic_max(&lstats[STAT_MAX_ERROR], as_uint(max_err));
+        } else {
+            mine->sample = NO_SAMPLE;
+        }
         atomic_inc(&lstats[cls]);
         if (cls == CLS_SPLIT || cls == CLS_EYE_SPLIT)
             my = atomic_add(&lchildren, 2u);
@@ -194,8 +296,9 @@ __kernel void bound_split(
             lstats[CLS_OVERFLOW] += lchildren;
             lbase = capacity;  /* marks: write nothing */
         }
-        for (int k = 0; k < NSTATS; ++k)
+        for (int k = 0; k < STAT_MAX_ERROR; ++k)
             if (lstats[k]) atomic_add(stats + k, lstats[k]);
+        atomic_max(stats + STAT_MAX_ERROR, lstats[STAT_MAX_ERROR]);
     }
     barrier(CLK_LOCAL_MEM_FENCE);
     if ((cls == CLS_SPLIT || cls == CLS_EYE_SPLIT) && lbase < capacity) {

@@ -10,7 +10,8 @@ __kernel void layout_check(__global uint* out)
     out[k++] = sizeof(work_item);   out[k++] = OFF(work_item, u0);  out[k++] = OFF(work_item, levels);
     out[k++] = sizeof(clip_patch);  out[k++] = OFF(clip_patch, y);  out[k++] = OFF(clip_patch, w);
     out[k++] = sizeof(world_patch); out[k++] = OFF(world_patch, y); out[k++] = OFF(world_patch, z);
-    out[k++] = sizeof(leaf_slot);   out[k++] = OFF(leaf_slot, depth_bits);
+    out[k++] = sizeof(leaf_slot);   out[k++] = OFF(leaf_slot, depth_bits); out[k++] = OFF(leaf_slot, t);
+    out[k++] = sizeof(hit_record);  out[k++] = OFF(hit_record, u);  out[k++] = OFF(hit_record, levels);
     out[k++] = sizeof(material);    out[k++] = OFF(material, ka);   out[k++] = OFF(material, specular_color);
     out[k++] = OFF(material, exponent);
 }

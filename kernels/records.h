@@ -5,8 +5,7 @@
 
 /* A subpatch of patch `patch`: the parameter rectangle
    [u0, u0+1] * 2^-lu  x  [v0, v0+1] * 2^-lv, kept as integers so deep subdivision stays exact.
-   levels packs lu (bits 0-7), lv (bits 8-15) and the number of eye splits so far (bits 16-23).
-   The z-buffer's per-sample record of the winning leaf is the same struct. */
+   levels packs lu (bits 0-7), lv (bits 8-15) and the number of eye splits so far (bits 16-23). */
 typedef struct {
     uint patch;
     uint u0;
@@ -33,10 +32,24 @@ typedef struct {
     float z[16];
 } world_patch;
 
-/* What one chunk item did to the z-buffer: the sample it wrote (NO_SAMPLE if none) and the depth. */
+/* The z-buffer's record of a sample's winning leaf: the patch, the hit's (u, v) on it (the leaf's
+   parameter centre, or with REFINE the Newton solution at the sample) and the leaf's levels (its
+   parameter rectangle is 2^-lu x 2^-lv: the texture filter footprint). */
+typedef struct {
+    uint patch;
+    float u;
+    float v;
+    uint levels;
+} hit_record;
+
+/* One sample written by a leaf: which, the key's depth, and the hit's parameter (s, t) in the leaf's
+   own rectangle ([0, 1]^2 is the leaf). A chunk item has LEAF_SAMPLES slots; unused ones, after the
+   last written, start with NO_SAMPLE. */
 typedef struct {
     uint sample;
     uint depth_bits;
+    float s;
+    float t;
 } leaf_slot;
 
 #define NO_SAMPLE 0xffffffffu
@@ -62,6 +75,11 @@ typedef struct {
 #define CLS_DEPTH_LIMIT 7   /* holds several samples at MAX_LEVEL in both directions: discarded */
 #define CLS_PRECISION   8   /* holds several samples, but its bound stopped shrinking (float32): discarded */
 #define CLS_OVERFLOW    9   /* children that did not fit the pool (the host prevents this) */
-#define NSTATS          10
+#define NCLASSES        10
+#define STAT_SAMPLES    10  /* samples written (a leaf may write several, or with REFINE none) */
+#define STAT_REJECTED   11  /* REFINE: samples in a leaf's bound that its surface does not reach */
+#define STAT_MAX_ERROR  12  /* float bits of the largest screen distance, in samples, between a written
+                               sample and the projection of the surface point recorded for it */
+#define NSTATS          13
 
 #endif

@@ -1,8 +1,9 @@
 /* The z-buffer's record pass (thesis chapter 5): after a chunk's leaves have written their keys,
-   each leaf whose key survived stores its identity (patch and parameter rectangle) as the sample's
-   record, for the deferred shading pass. A later chunk's nearer leaf overwrites both.
+   each sample whose key a leaf of the chunk holds stores that leaf's hit record (patch, (u, v),
+   levels) for the deferred shading pass. A later chunk's nearer leaf overwrites both.
 
-   Compile-time constants: ZBUF_ATOMIC64 (see zbuffer.h). */
+   Compile-time constants: LEAF_SAMPLES (slots per chunk item, see bound_split.cl), ZBUF_ATOMIC64
+   (see zbuffer.h). */
 #include "records.h"
 #include "zbuffer.h"
 
@@ -14,26 +15,36 @@ __kernel void payload_min(
 {
     uint i = get_global_id(0);
     if (i >= count) return;
-    leaf_slot slot = slots[i];
-    if (slot.sample == NO_SAMPLE) return;
+    __global const leaf_slot* mine = slots + (size_t)LEAF_SAMPLES * i;
+    if (mine->sample == NO_SAMPLE) return;
+    work_item it = pool[first + i];
+    uint payload = item_hash(it.patch, it.u0, it.v0, it.levels);
     __global uint* words = (__global uint*)zbuf;
-    if (words[2 * slot.sample + 1] == slot.depth_bits) {
-        work_item it = pool[first + i];
-        atomic_min(words + 2 * slot.sample, item_hash(it.patch, it.u0, it.v0, it.levels));
-    }
+    for (uint k = 0; k < LEAF_SAMPLES && mine[k].sample != NO_SAMPLE; ++k)
+        if (words[2 * mine[k].sample + 1] == mine[k].depth_bits)
+            atomic_min(words + 2 * mine[k].sample, payload);
 }
 
 __kernel void commit(
     __global const work_item* pool, uint first, uint count,  /* in: the chunk's items */
     __global const leaf_slot* slots,                          /* in: what each one wrote */
     __global const ulong* zbuf,                               /* in: keys after the chunk */
-    __global work_item* zrec)                                 /* out: record of each sample's winner */
+    __global hit_record* zrec)                                /* out: record of each sample's winner */
 {
     uint i = get_global_id(0);
     if (i >= count) return;
-    leaf_slot slot = slots[i];
-    if (slot.sample == NO_SAMPLE) return;
+    __global const leaf_slot* mine = slots + (size_t)LEAF_SAMPLES * i;
+    if (mine->sample == NO_SAMPLE) return;
     work_item it = pool[first + i];
-    if (zbuf[slot.sample] == zkey(slot.depth_bits, item_hash(it.patch, it.u0, it.v0, it.levels)))
-        zrec[slot.sample] = it;
+    uint payload = item_hash(it.patch, it.u0, it.v0, it.levels);
+    int lu = (int)LEVEL_U(it.levels), lv = (int)LEVEL_V(it.levels);
+    for (uint k = 0; k < LEAF_SAMPLES && mine[k].sample != NO_SAMPLE; ++k) {
+        leaf_slot slot = mine[k];
+        if (zbuf[slot.sample] == zkey(slot.depth_bits, payload)) {
+            /* u = (u0 + s) 2^-lu, from two exact terms, rounded once */
+            hit_record r = {it.patch, ldexp((float)it.u0, -lu) + ldexp(slot.s, -lu),
+                            ldexp((float)it.v0, -lv) + ldexp(slot.t, -lv), it.levels};
+            zrec[slot.sample] = r;
+        }
+    }
 }

@@ -1,11 +1,13 @@
 /* Deferred shading (thesis chapter 5): one work-item per pixel reads the z-buffer's winning record,
-   evaluates the original patch at the leaf's parameter centre, and shades it once with Phong's model
+   evaluates the original patch at the hit's (u, v), and shades it once with Phong's model
    (two-sided: the normal is turned towards the viewer for shading only).
    At one sample per pixel the resolve stage is this kernel's write; a filter comes with anti-aliasing.
 
    Compile-time constants (host/device.py: kernel_defines):
-     N_DISTANT     uint  distant lights; lights[] holds (colour * intensity, unit vector to light)
-     N_POINT       uint  point lights, after the distant ones: (colour * intensity, position - eye)
+     N_DISTANT     int   distant lights; lights[] holds (colour * intensity, unit vector to light);
+                         -1: the count is the argument n_distant (the everything-on build)
+     N_POINT       int   point lights, after the distant ones: (colour * intensity, position - eye);
+                         -1: the argument n_point
      HAS_SPECULAR  0|1   any material with ks > 0 lit by a distant or point light
      TWO_SIDED     0|1   turn the normal towards the viewer before lighting
      AOV_NORMAL    0|1   write the unflipped world normal
@@ -13,6 +15,17 @@
 #include "records.h"
 #include "bezier.h"
 #include "zbuffer.h"
+
+#if N_DISTANT < 0
+#define LIGHTS_DISTANT n_distant
+#else
+#define LIGHTS_DISTANT N_DISTANT
+#endif
+#if N_POINT < 0
+#define LIGHTS_POINT n_point
+#else
+#define LIGHTS_POINT N_POINT
+#endif
 
 typedef struct { float3 color; float3 vec; } light_rec;
 
@@ -41,11 +54,12 @@ inline float3 phong(float3 n, float3 V, float3 L, float3 radiance, __global cons
 
 __kernel void shade(
     __global const ulong* zbuf,              /* in: winning key per sample */
-    __global const work_item* zrec,          /* in: winning record per sample */
+    __global const hit_record* zrec,         /* in: winning record per sample */
     __global const world_patch* patches,     /* in: patches, eye at the origin, world axes */
     __global const uint* patch_material,     /* in: material index per patch */
     __global const material* materials,      /* in */
-    __global const float* lights,            /* in: N_DISTANT + N_POINT records of 6 floats */
+    __global const float* lights,            /* in: distant then point lights, 6 floats each */
+    int n_distant, int n_point,              /* light counts, read only where N_DISTANT/N_POINT are -1 */
     float4 ambient,                          /* sum of the ambient lights (colour * intensity) */
     float4 background,                       /* colour of empty pixels (alpha is written as 0) */
     uint width, uint height,
@@ -74,11 +88,8 @@ __kernel void shade(
 #endif
         return;
     }
-    work_item r = zrec[s];
-    uint lu = LEVEL_U(r.levels), lv = LEVEL_V(r.levels);
-    /* The leaf's parameter centre (2 u0 + 1) 2^-(lu + 1), rounded once. */
-    float u = ldexp((float)(2u * r.u0 + 1u), -(int)lu - 1);
-    float v = ldexp((float)(2u * r.v0 + 1u), -(int)lv - 1);
+    hit_record r = zrec[s];
+    float u = clamp(r.u, 0.0f, 1.0f), v = clamp(r.v, 0.0f, 1.0f);
     __global const world_patch* p = patches + r.patch;
     float3 c[16];
     for (int k = 0; k < 16; ++k) c[k] = (float3)(p->x[k], p->y[k], p->z[k]);
@@ -92,11 +103,11 @@ __kernel void shade(
     __global const material* m = materials + patch_material[r.patch];
     float3 base = vload3(0, m->color), spec_color = vload3(0, m->specular_color);
     float3 col = (m->ka * base) * ambient.xyz;
-    for (int k = 0; k < N_DISTANT; ++k) {
+    for (int k = 0; k < LIGHTS_DISTANT; ++k) {
         light_rec l = read_light(lights, k);
         col += phong(ns, V, l.vec, l.color, m, base, spec_color);
     }
-    for (int k = N_DISTANT; k < N_DISTANT + N_POINT; ++k) {
+    for (int k = LIGHTS_DISTANT; k < LIGHTS_DISTANT + LIGHTS_POINT; ++k) {
         light_rec l = read_light(lights, k);
         float3 d = l.vec - j.p;
         float d2 = dot(d, d);

@@ -137,6 +137,28 @@ def test_teapot_matches_float64_reference(teapot):
                                                 "eye_splits", "eye_discards", "depth_limit"))
 
 
+@pytest.mark.parametrize("leaf_size,refine", [(4.0, False), (0.5, False), (1.0, True), (4.0, True)])
+def test_leaf_size_and_refine_match_float64_reference(teapot, leaf_size, refine):
+    """The leaf test at t samples and Newton refinement decide as the float64 reference does, up to
+    float32 ties; refined hits project onto their samples within the tolerance."""
+    size = 96
+    ref = reference.subdivide(teapot, size, size, leaf_size=leaf_size, refine=refine)
+    r = _render(teapot, width=size, height=size, aovs=("uv",), leaf_size=leaf_size, refine=refine)
+    dev_cov, ref_cov = r.alpha == 1, ref.covered
+    assert (dev_cov ^ ref_cov).sum() <= 0.003 * ref_cov.sum() + 2
+    both = dev_cov & ref_cov
+    rel = np.abs(r.z[both] - ref.depth[both]) / ref.depth[both]
+    assert np.percentile(rel, 99) <= (1e-6 if refine else 1e-5)
+    same = (r.patch == ref.patch)[both]
+    assert same.mean() >= 0.99
+    duv = np.abs(r.uv - ref.uv()).max(-1)[both][same]
+    assert np.percentile(duv, 99) <= (1e-5 if refine else 1e-6)
+    assert abs(r.stats.samples_written - ref.samples_written) <= 0.003 * ref.samples_written
+    assert r.stats.max_error_px <= r.stats.error_bound_px
+    if refine:
+        assert abs(r.stats.samples_rejected - ref.samples_rejected) <= 0.01 * ref.samples_rejected + 5
+
+
 def test_shading_matches_numpy_at_the_same_hits(teapot):
     r = _render(teapot, width=96, height=96, aovs=("uv", "normal"))
     hit = r.alpha == 1
