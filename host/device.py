@@ -23,7 +23,7 @@ PROGRAM_DEFINES = {
     "bound_split": ("MAX_LEVEL", "MAX_EYE_SPLITS", "STALL_LEVEL", "LEAF_SIZE", "LEAF_CATMULL", "LEAF_SAMPLES", "REFINE",
                     "REFINE_TOL", "ZBUF_ATOMIC64"),
     "sample": ("LEAF_SAMPLES", "ZBUF_ATOMIC64"),
-    "shade": ("ZBUF_ATOMIC64", "N_DISTANT", "N_POINT", "HAS_SPECULAR", "TWO_SIDED", "AOV_NORMAL", "AOV_UV"),
+    "shade": ("ZBUF_ATOMIC64", "N_DISTANT", "N_POINT", "HAS_SPECULAR", "TWO_SIDED", "AOV_NORMAL", "AOV_UV", "PIECES"),
 }
 
 
@@ -179,10 +179,11 @@ def check_layout(ctx, queue):
                           f"host/records.py {want} on {describe(ctx.devices[0])}")
 
 
-def kernel_defines(scene, options, atomic64):
+def kernel_defines(scene, options, atomic64, pieces=False):
     """The one dict of -D defines that specialises the kernels to a scene and its options.
     With options.specialise off every feature is compiled in: light counts become kernel arguments
-    (N_DISTANT = N_POINT = -1), specular and both AOVs on (their buffers are then written too)."""
+    (N_DISTANT = N_POINT = -1), specular and both AOVs on (their buffers are then written too).
+    pieces: the host split patches into pieces (patches.make_pieces)."""
     kinds = [light.kind for light in scene.lights]
     n_lit = kinds.count("distant") + kinds.count("point")
     used = set(int(m) for m in np.unique(scene.patch_material)) if len(scene.patch_material) else set()
@@ -203,6 +204,7 @@ def kernel_defines(scene, options, atomic64):
         "TWO_SIDED": bool(options.two_sided),
         "AOV_NORMAL": every or "normal" in options.aovs,
         "AOV_UV": every or "uv" in options.aovs,
+        "PIECES": every or bool(pieces),
     }
 
 

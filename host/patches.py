@@ -3,21 +3,131 @@
 - clip: raster-homogeneous (X, Y, W) in sample units (host/camera.py), what subdivision bounds.
 - world: world axes with the eye at the origin, what shading evaluates; camera-relative so that a
   scene far from the origin keeps float32 precision where it is seen.
+- pieces: before either, patches that float32 could not resolve where they are seen (control points
+  far outside the image relative to their depth: huge patches near the eye, extreme zooms) are split
+  on the host in float64 into pieces, and pieces wholly off screen or behind the eye are dropped. A
+  piece table maps each piece back to its patch and parameter rectangle.
 Bezier patches only for now; other bases convert to Bezier control points before this step.
 """
+from dataclasses import dataclass
+
 import numpy as np
 
 from .records import CLIP_PATCH, WORLD_PATCH
 
+# A piece is split on the host while max(|X|, |Y|) / W of its raster-homogeneous control points
+# exceeds this many samples (or twice the image, if larger): float32 then keeps every subpatch's
+# raster position to about 2^-24 of it, 1e-3 samples.
+PIECE_RATIO = 2.0**14
+MAX_PIECE_LEVELS = 48     # host halvings of one patch, u and v together
+MAX_PIECES = 2**20        # the host stops splitting beyond this many pieces
+
+
+def clip_xyw(patches, view, samples_per_axis=1):
+    """(P, 4, 4, 3) world control points -> (P, 16, 3) raster-homogeneous X, Y, W in float64, in
+    sample units, computed relative to the eye."""
+    rel = np.asarray(patches, dtype=np.float64).reshape(-1, 16, 3) - view.eye
+    cam = rel @ view.camera_from_world[:3, :3].T      # the eye is already at the origin
+    xyw = cam @ view.raster_from_camera[:, :3].T      # (P, 16, 3): X, Y, W
+    xyw[..., :2] *= samples_per_axis
+    return xyw
+
+
+def front_bound(X, Y, W, near):
+    """Raster box (xmin, xmax, ymin, ymax) of the part of each hull (N, 16) in front of the near
+    plane: the projected control points in front and the crossings of W = near by the segments to
+    the points behind (kernels/bound_split.cl)."""
+    front = W > near
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x, y = X / W, Y / W
+        t = (W[:, :, None] - near) / (W[:, :, None] - W[:, None, :])
+        xc = (X[:, :, None] + t * (X[:, None, :] - X[:, :, None])) / near
+        yc = (Y[:, :, None] + t * (Y[:, None, :] - Y[:, :, None])) / near
+    pair = (front[:, :, None] & ~front[:, None, :]).reshape(len(X), -1)
+    lo = lambda a, m: np.where(m, a.reshape(len(X), -1), np.inf).min(1)
+    hi = lambda a, m: np.where(m, a.reshape(len(X), -1), -np.inf).max(1)
+    return (np.minimum(lo(x, front), lo(xc, pair)), np.maximum(hi(x, front), hi(xc, pair)),
+            np.minimum(lo(y, front), lo(yc, pair)), np.maximum(hi(y, front), hi(yc, pair)))
+
+
+@dataclass
+class Pieces:
+    ctrl: np.ndarray     # (N, 4, 4, 3) float64 world control points of each piece
+    patch: np.ndarray    # (N,) int64 the patch each piece is part of
+    rect: np.ndarray     # (N, 4) float64 (u0, v0, du, dv): the piece is [u0, u0+du] x [v0, v0+dv]
+    culled: int          # pieces dropped on the host (off screen or behind the eye)
+    levels: int          # most host halvings of any patch
+
+    @property
+    def identity(self):
+        """True where the pieces are the scene's patches, unchanged and in order."""
+        return self.levels == 0 and self.culled == 0
+
+
+def _halves(ctrl, along_u):
+    """de Casteljau at 1/2 in float64: the two halves of each net (N, 4, 4, 3) along u or v."""
+    c = ctrl if along_u else ctrl.swapaxes(1, 2)
+    a01, a12, a23 = (c[:, 0] + c[:, 1]) / 2, (c[:, 1] + c[:, 2]) / 2, (c[:, 2] + c[:, 3]) / 2
+    b0, b1 = (a01 + a12) / 2, (a12 + a23) / 2
+    m = (b0 + b1) / 2
+    lo = np.stack([c[:, 0], a01, b0, m], 1)
+    hi = np.stack([m, b1, a23, c[:, 3]], 1)
+    return (lo, hi) if along_u else (lo.swapaxes(1, 2), hi.swapaxes(1, 2))
+
+
+def make_pieces(patches, view, samples_per_axis=1):
+    """Split, in float64, the patches that float32 could not resolve where they are seen, and drop
+    those wholly off screen or behind the near plane. Returns Pieces."""
+    ctrl = np.asarray(patches, dtype=np.float64).reshape(-1, 4, 4, 3)
+    patch = np.arange(len(ctrl), dtype=np.int64)
+    rect = np.tile([0.0, 0.0, 1.0, 1.0], (len(ctrl), 1))
+    ws, hs = view.width * samples_per_axis, view.height * samples_per_axis
+    limit = max(PIECE_RATIO, 2.0 * max(ws, hs))
+    near = view.near
+    done, culled, level = [], 0, 0
+    while len(ctrl):
+        xyw = clip_xyw(ctrl, view, samples_per_axis)
+        X, Y, W = xyw[..., 0], xyw[..., 1], xyw[..., 2]
+        front = W > near
+        xmin, xmax, ymin, ymax = front_bound(X, Y, W, near)
+        keep = front.any(1) & ~((xmax < 0) | (ymax < 0) | (xmin > ws) | (ymin > hs))
+        culled += int((~keep).sum())
+        wmin = np.where(front.all(1), W.min(1), near)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ratio = np.maximum(np.abs(X).max(1), np.abs(Y).max(1)) / wmin
+        split = keep & ~(ratio <= limit)
+        if level >= MAX_PIECE_LEVELS or sum(len(d[0]) for d in done) + 2 * split.sum() > MAX_PIECES:
+            split[:] = False
+        done.append((ctrl[keep & ~split], patch[keep & ~split], rect[keep & ~split]))
+        if not split.any():
+            break
+        level += 1
+        ctrl, patch, rect = ctrl[split], patch[split], rect[split]
+        # Halve along the parameter direction with the longer control net in world space.
+        eu = np.linalg.norm(np.diff(ctrl, axis=1), axis=-1).sum(1).max(1)
+        ev = np.linalg.norm(np.diff(ctrl, axis=2), axis=-1).sum(2).max(1)
+        along_u = eu >= ev
+        parts = []
+        for au in (True, False):
+            k = along_u == au
+            lo, hi = _halves(ctrl[k], au)
+            r = rect[k].copy()
+            r[:, 2 if au else 3] /= 2
+            r2 = r.copy()
+            r2[:, 0 if au else 1] += r[:, 2 if au else 3]
+            parts += [(lo, patch[k], r), (hi, patch[k], r2)]
+        ctrl, patch, rect = (np.concatenate(x) for x in zip(*parts))
+    if not done:
+        return Pieces(np.zeros((0, 4, 4, 3)), np.zeros(0, np.int64), np.zeros((0, 4)), culled, 0)
+    ctrl, patch, rect = (np.concatenate(x) for x in zip(*done))
+    order = np.lexsort((rect[:, 1], rect[:, 0], patch))   # deterministic, by patch then rectangle
+    return Pieces(ctrl[order], patch[order], rect[order], culled, level)
+
 
 def to_clip(patches, view, samples_per_axis=1):
     """(P, 4, 4, 3) world control points -> (P,) CLIP_PATCH records."""
-    rel = np.asarray(patches, dtype=np.float64).reshape(-1, 16, 3) - view.eye
-    rotation = view.camera_from_world[:3, :3]
-    cam = rel @ rotation.T                      # the eye is already at the origin
-    xyw = cam @ view.raster_from_camera[:, :3].T  # (P, 16, 3): X, Y, W
-    xyw[..., :2] *= samples_per_axis
-    out = np.zeros(len(rel), dtype=CLIP_PATCH)
+    xyw = clip_xyw(patches, view, samples_per_axis)
+    out = np.zeros(len(xyw), dtype=CLIP_PATCH)
     with np.errstate(over="ignore"):
         out["x"], out["y"], out["w"] = xyw[..., 0], xyw[..., 1], xyw[..., 2]
     bad = ~(np.isfinite(out["x"]).all(1) & np.isfinite(out["y"]).all(1) & np.isfinite(out["w"]).all(1))

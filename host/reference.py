@@ -11,6 +11,7 @@ import numpy as np
 
 from .camera import make_view
 from .device import REFINE_TOL, STALL_LEVEL
+from .patches import clip_xyw, front_bound, make_pieces
 from .records import STAT_NAMES, item_hash
 
 
@@ -27,8 +28,7 @@ def restriction_matrices(a, b):
 
 def clip_points(patches, view):
     """(P, 4, 4, 3) world -> (P, 4, 4, 3) raster-homogeneous (X, Y, W), float64 (patches.to_clip)."""
-    rel = np.asarray(patches, dtype=np.float64) - view.eye
-    return rel @ view.camera_from_world[:3, :3].T @ view.raster_from_camera[:, :3].T
+    return clip_xyw(patches, view).reshape(-1, 4, 4, 3)
 
 
 def _restrict(ctrl, u0, lu, v0, lv):
@@ -49,27 +49,13 @@ def _box_size(ctrl, u0, lu, v0, lv, near):
     return np.where((W > near).all(1), size, np.inf)
 
 
-def _front_bound(X, Y, W, near):
-    """Box of the part of each hull in front of the near plane: the projected control points in
-    front and the crossings of W = near by the segments to the points behind (bound_split.cl)."""
-    front = W > near
-    with np.errstate(divide="ignore", invalid="ignore"):
-        x, y = X / W, Y / W
-        t = (W[:, :, None] - near) / (W[:, :, None] - W[:, None, :])
-        xc = (X[:, :, None] + t * (X[:, None, :] - X[:, :, None])) / near
-        yc = (Y[:, :, None] + t * (Y[:, None, :] - Y[:, :, None])) / near
-    pair = (front[:, :, None] & ~front[:, None, :]).reshape(len(X), -1)
-    lo = lambda a, m: np.where(m, a.reshape(len(X), -1), np.inf).min(1)
-    hi = lambda a, m: np.where(m, a.reshape(len(X), -1), -np.inf).max(1)
-    return (np.minimum(lo(x, front), lo(xc, pair)), np.maximum(hi(x, front), hi(xc, pair)),
-            np.minimum(lo(y, front), lo(yc, pair)), np.maximum(hi(y, front), hi(yc, pair)))
-
-
 @dataclass
 class ReferenceFrame:
     depth: np.ndarray     # (H, W) float64, +inf where empty
     patch: np.ndarray     # (H, W) int64, -1 where empty
-    u0: np.ndarray        # (H, W) the winning leaf's integer rectangle
+    piece: np.ndarray     # (H, W) int64 index into pieces (patches.make_pieces), -1 where empty
+    rect: np.ndarray      # (N, 4) each piece's rectangle (u0, v0, du, dv) on its patch
+    u0: np.ndarray        # (H, W) the winning leaf's integer rectangle on its piece
     v0: np.ndarray
     levels: np.ndarray    # packed (lu, lv, eye splits) as in records.h
     s: np.ndarray         # (H, W) the hit's parameter in the leaf's rectangle: 0.5 = its centre
@@ -84,9 +70,12 @@ class ReferenceFrame:
         return np.isfinite(self.depth)
 
     def uv(self):
-        """(H, W, 2) the hits' (u, v): (u0 + s) 2^-lu, (v0 + t) 2^-lv."""
+        """(H, W, 2) the hits' (u, v) on their patches: (u0 + s) 2^-lu on the piece, mapped by its
+        rectangle."""
         lu, lv = self.levels & 0xFF, (self.levels >> 8) & 0xFF
-        return np.stack([(self.u0 + self.s) * 2.0**-lu, (self.v0 + self.t) * 2.0**-lv], -1)
+        r = self.rect[np.maximum(self.piece, 0)] if len(self.rect) else np.zeros(self.piece.shape + (4,))
+        return np.stack([r[..., 0] + r[..., 2] * (self.u0 + self.s) * 2.0**-lu,
+                         r[..., 1] + r[..., 3] * (self.v0 + self.t) * 2.0**-lv], -1)
 
 
 def _bicubic(c, s, t):
@@ -124,7 +113,8 @@ def refine_samples(X, Y, W, sx, sy, near, iterations=12, margin=0.5):
 def subdivide(scene, width, height, max_level=30, max_eye_splits=48, leaf_size=1.0, refine=False):
     """Catmull subdivision of the scene into a z-buffer (kernels/bound_split.cl + sample.cl)."""
     view = make_view(scene.camera, width, height)
-    clip = clip_points(scene.patches, view)
+    pieces = make_pieces(scene.patches, view)
+    clip = clip_points(pieces.ctrl, view)
     near = view.near
     counts = dict.fromkeys(STAT_NAMES, 0)
     patch = np.arange(len(clip), dtype=np.int64)
@@ -148,7 +138,7 @@ def subdivide(scene, width, height, max_level=30, max_eye_splits=48, leaf_size=1
         xmin, xmax, ymin, ymax = x.min(1), x.max(1), y.min(1), y.max(1)
         if straddle.any():
             k = np.flatnonzero(straddle)
-            xmin[k], xmax[k], ymin[k], ymax[k] = _front_bound(X[k], Y[k], W[k], near)
+            xmin[k], xmax[k], ymin[k], ymax[k] = front_bound(X[k], Y[k], W[k], near)
         todo = cls == -1
         off = todo & ((xmax < 0) | (ymax < 0) | (xmin > width) | (ymin > height))
         cls[off] = 2
@@ -228,7 +218,8 @@ def subdivide(scene, width, height, max_level=30, max_eye_splits=48, leaf_size=1
         patch, u0, v0, lu, lv, eye = (np.concatenate(parts) for parts in zip(*nxt))
 
     n = width * height
-    frame = ReferenceFrame(depth=np.full(n, np.inf), patch=np.full(n, -1), u0=np.zeros(n, np.int64),
+    frame = ReferenceFrame(depth=np.full(n, np.inf), patch=np.full(n, -1), piece=np.full(n, -1),
+                           rect=pieces.rect, u0=np.zeros(n, np.int64),
                            v0=np.zeros(n, np.int64), levels=np.zeros(n, np.int64), s=np.zeros(n),
                            t=np.zeros(n), counts=counts, items_per_level=items_per_level,
                            samples_rejected=rejected)
@@ -242,7 +233,9 @@ def subdivide(scene, width, height, max_level=30, max_eye_splits=48, leaf_size=1
         win = order[first]
         for name in ("depth", "patch", "u0", "v0", "levels", "s", "t"):
             getattr(frame, name)[L["sample"][win]] = L[name][win]
-    for name in ("depth", "patch", "u0", "v0", "levels", "s", "t"):
+        frame.piece = frame.patch.copy()
+        frame.patch = np.where(frame.piece >= 0, pieces.patch[np.maximum(frame.piece, 0)], -1)
+    for name in ("depth", "patch", "piece", "u0", "v0", "levels", "s", "t"):
         setattr(frame, name, getattr(frame, name).reshape(height, width))
     return frame
 

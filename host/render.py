@@ -16,7 +16,7 @@ import pyopencl as cl
 from . import device as devmod
 from .camera import make_view
 from .options import RenderOptions
-from .patches import to_clip, to_world
+from .patches import make_pieces, to_clip, to_world
 from .records import HIT_RECORD
 from .shade import shade
 from .subdivide import RenderError, subdivide
@@ -34,6 +34,8 @@ class RenderStats:
     width: int
     height: int
     patches: int
+    pieces: int                           # after the host's float64 splits and culls (patches.make_pieces)
+    pieces_culled: int
     zbuffer: str                          # 'atomic64' or 'two-pass'
     defines: dict
     stage_ms: dict                        # stage -> device time from profiling events, summed
@@ -59,6 +61,7 @@ class RenderStats:
         """The --stats report as text."""
         lines = [f"device       {self.device}",
                  f"image        {self.width}x{self.height}, {self.patches} patches, z-buffer {self.zbuffer}",
+                 f"pieces       {self.pieces} after the host's float64 splits, {self.pieces_culled} culled there",
                  f"time         {self.total_ms:.2f} ms total (program builds {self.build_ms:.1f} ms, apart)",
                  "stage          launches    device ms   % of total"]
         for stage, ms in self.stage_ms.items():
@@ -130,9 +133,13 @@ def render(scene, options=None):
         raise RenderError(f"a {width}x{height} image needs {frame_bytes / 2**30:.2f} GiB of frame buffers; "
                           f"{devmod.describe(dev)} allows {limit / 2**30:.2f} GiB")
     atomic64 = _zbuffer_mode(dev, options)
+    t0 = time.perf_counter()
+    view = make_view(scene.camera, width, height)
+    pieces = make_pieces(scene.patches, view)
+    host_ms = 1e3 * (time.perf_counter() - t0)
     t_build = time.perf_counter()
     ctx, queue = devmod.context_for(dev)
-    defines = devmod.kernel_defines(scene, options, atomic64)
+    defines = devmod.kernel_defines(scene, options, atomic64, pieces=not pieces.identity)
     programs = {name: devmod.get_kernels(ctx, name, defines) for name in ("bound_split", "sample", "shade")}
     programs["atomic64"] = atomic64
     limit = devmod.kernel_work_group_limit(programs["bound_split"].bound_split, dev)
@@ -142,9 +149,8 @@ def render(scene, options=None):
     build_ms = 1e3 * (time.perf_counter() - t_build)
 
     t0 = time.perf_counter()
-    view = make_view(scene.camera, width, height)
-    clip_np = to_clip(scene.patches, view)
-    world_np = to_world(scene.patches, view)
+    clip_np = to_clip(pieces.ctrl, view)
+    world_np = to_world(pieces.ctrl, view)
     mf = cl.mem_flags
     events = []
     clip_g = cl.Buffer(ctx, mf.READ_ONLY, max(1, clip_np.nbytes))
@@ -157,8 +163,8 @@ def render(scene, options=None):
     sub = subdivide(queue, programs, clip_g, len(clip_np), width, height, view.near,
                     zbuf_g, zrec_g, options)
     images, shade_events = shade(queue, programs["shade"], defines, zbuf_g, zrec_g, world_np,
-                                 scene.patch_material, scene, view)
-    total_ms = 1e3 * (time.perf_counter() - t0)
+                                 pieces, scene, view)
+    total_ms = host_ms + 1e3 * (time.perf_counter() - t0)
 
     stage_ms, launches = {}, {}
     for stage, ev in events + sub.events + shade_events:
@@ -166,7 +172,8 @@ def render(scene, options=None):
         launches[stage] = launches.get(stage, 0) + 1
     rgba = images["rgba"]
     stats = RenderStats(
-        device=devmod.describe(dev), width=width, height=height, patches=len(clip_np),
+        device=devmod.describe(dev), width=width, height=height, patches=len(scene.patches),
+        pieces=len(clip_np), pieces_culled=pieces.culled,
         zbuffer="atomic64" if atomic64 else "two-pass", defines=defines, stage_ms=stage_ms,
         launches=launches, build_ms=build_ms, total_ms=total_ms, items_per_level=sub.items_per_level,
         counts=sub.counts, chunks=sub.chunks, peak_worklist_bytes=sub.peak_bytes,

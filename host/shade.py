@@ -32,7 +32,7 @@ def light_records(lights, eye):
     return ambient, packed
 
 
-def shade(queue, program, defines, zbuf_g, zrec_g, world_np, patch_material, scene, view):
+def shade(queue, program, defines, zbuf_g, zrec_g, world_np, pieces, scene, view):
     """Shade every pixel. Returns ({output name: numpy array [row][column][...]}, [(stage, event)])."""
     ctx = queue.context
     mf = cl.mem_flags
@@ -47,7 +47,9 @@ def shade(queue, program, defines, zbuf_g, zrec_g, world_np, patch_material, sce
         return cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=array)
 
     world_g = upload(world_np)
-    material_g = upload(patch_material.astype(np.uint32))
+    material_g = upload(scene.patch_material[pieces.patch].astype(np.uint32))
+    piece_patch_g = upload(pieces.patch.astype(np.uint32))
+    piece_rect_g = upload(pieces.rect.astype(np.float32))
     materials_g = upload(material_records(scene.materials))
     ambient, lights = light_records(scene.lights, view.eye)
     lights_g = upload(lights)
@@ -65,7 +67,8 @@ def shade(queue, program, defines, zbuf_g, zrec_g, world_np, patch_material, sce
     lx = min(16, kmax)
     ly = max(1, min(4, kmax // lx))
     events.append(("shade", program.shade(
-        queue, (-(-w // lx) * lx, -(-h // ly) * ly), (lx, ly), zbuf_g, zrec_g, world_g, material_g, materials_g, lights_g,
+        queue, (-(-w // lx) * lx, -(-h // ly) * ly), (lx, ly), zbuf_g, zrec_g, world_g, material_g,
+        piece_patch_g, piece_rect_g, materials_g, lights_g,
         np.int32(sum(l.kind == "distant" for l in scene.lights)),
         np.int32(sum(l.kind == "point" for l in scene.lights)), ambient, background, np.uint32(w), np.uint32(h), *buffers.values())))
     result = {}

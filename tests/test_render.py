@@ -221,7 +221,8 @@ def test_tiny_budget_gives_the_identical_image(teapot):
 
 
 def test_statistics_count_what_happened():
-    # One patch in front, one wholly behind the eye, one off screen, one straddling the near plane.
+    # One patch in front, one wholly behind the eye, one off screen, one straddling the near plane:
+    # the host culls the second and third whole, the device counts its own culls of subpatches.
     scene = make_scene([_flat_facing(10.25, 30.75, 10.25, 30.75, 5.0),
                         _flat_facing(10.25, 30.75, 10.25, 30.75, 5.0) * [1, 1, -1],
                         _flat_facing(100.25, 130.75, 10.25, 30.75, 5.0),
@@ -229,9 +230,9 @@ def test_statistics_count_what_happened():
                        near=0.5)
     r = _render(scene, width=64, height=64)
     c = r.stats.counts
+    assert r.stats.pieces_culled == 2 and r.stats.pieces == 2 == r.stats.items_per_level[0]
     assert c["behind_eye"] >= 1 and c["offscreen"] >= 1 and c["eye_splits"] >= 1
     assert c["leaves"] >= 21 * 21 and r.stats.covered_pixels >= 21 * 21
-    assert r.stats.items_per_level[0] == 4
 
 
 def test_empty_scene_renders_background():
@@ -312,38 +313,37 @@ def _ground(half_width, size=128):
         "objects": [{"patches": [patch.tolist()]}]})
 
 
-def test_large_ill_conditioned_patch_matches_reference_until_float32_runs_out():
-    # 4e4 units wide from 1 unit away: deep (45 levels) but still within float32: no discards.
-    scene = _ground(2e4)
+@pytest.mark.parametrize("half_width", [2e4, 1e6, 1e8])
+def test_huge_patch_near_the_eye_matches_reference(half_width):
+    """A flat patch up to 2e8 units wide seen from 1 unit above it: float32 cannot resolve it whole,
+    so the host splits it into float64 pieces; then nothing is discarded and coverage and depth
+    match the float64 reference."""
+    scene = _ground(half_width)
     ref = reference.subdivide(scene, 128, 128)
-    r = _render(scene)
-    assert ref.counts["precision_limit"] == 0 and r.stats.counts["precision_limit"] == 0
-    assert len(r.stats.items_per_level) > 40
+    r = _render(scene, aovs=("uv",))
+    assert r.stats.pieces > 1 and r.stats.counts["precision_limit"] == 0
     assert np.array_equal(r.alpha == 1, ref.covered)
-    # 1e6 units: float32 cannot resolve the patch near the eye. It must finish quickly, count the
-    # subpatches it gave up on, and say so.
-    with pytest.warns(patchcl.RenderWarning, match="float32 precision"):
-        r = _render(_ground(1e6))
-    assert r.stats.counts["precision_limit"] > 0
-    assert sum(r.stats.items_per_level) < 64 * 128 * 128
+    both = ref.covered
+    rel = np.abs(r.z[both] - ref.depth[both]) / ref.depth[both]
+    assert np.percentile(rel, 99) <= 1e-5
+    assert (r.patch[both] == 0).all()
 
 
-@pytest.mark.parametrize("size", [32, 64])
-def test_magnification_beyond_float32_finishes_and_says_so(teapot, size):
-    # A 1e-9 degree field of view: float32 cannot resolve a pixel. Either the bounds are seen to
-    # stall (discarded, counted, warned) or the subpatch count passes its limit (RenderError).
+@pytest.mark.parametrize("fov_y", [1e-5, 1e-9])
+def test_magnification_beyond_float32_is_resolved_by_float64_pieces(teapot, fov_y):
+    """A field of view of 1e-9 degrees: a pixel is about 1e-13 of the patch, far below float32's
+    2^-24. The host splits the patch in float64 until float32 resolves its pieces: the frame is
+    covered, nothing is discarded, and the (u, v) written match the float64 reference's to float32
+    rounding."""
     import dataclasses
-    import warnings
-    scene = dataclasses.replace(teapot, camera=dataclasses.replace(teapot.camera, fov_y=1e-9))
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        try:
-            r = _render(scene, width=size, height=size)
-        except patchcl.RenderError as e:
-            assert "beyond float32 precision" in str(e)
-            return
-    assert r.stats.counts["precision_limit"] + r.stats.counts["depth_limit"] > 0
-    assert any(issubclass(w.category, patchcl.RenderWarning) for w in caught)
+    scene = dataclasses.replace(teapot, camera=dataclasses.replace(teapot.camera, fov_y=fov_y))
+    r = _render(scene, width=32, height=32, aovs=("uv",), refine=True)
+    ref = reference.subdivide(scene, 32, 32, refine=True)
+    assert r.stats.counts["precision_limit"] + r.stats.counts["depth_limit"] == 0
+    assert (r.alpha == 1).all() and ref.covered.all()
+    assert (r.patch == ref.patch).all()
+    ulp = np.spacing(np.abs(ref.uv()).astype(np.float32)).astype(np.float64)
+    assert (np.abs(r.uv - ref.uv()) <= 2 * ulp).all()
 
 
 def test_depth_limit_is_counted_like_the_reference_and_warned(teapot):
@@ -365,6 +365,6 @@ def test_floor_under_a_level_camera_is_complete():
         "objects": [{"patches": [floor.tolist()]}]})
     ref = reference.subdivide(scene, 128, 128)
     r = _render(scene)
-    assert r.stats.counts["eye_splits"] > 0 and r.stats.counts["eye_discards"] == 0
+    assert r.stats.pieces > 1 and r.stats.counts["eye_discards"] == 0
     assert np.array_equal(r.alpha == 1, ref.covered)
     assert (r.alpha[66:] == 1).all()   # everything below the horizon (row 64) but its own row or two
