@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import pyopencl as cl
 
+from .options import SUBDIVISION_FORMS
 from .records import expected_layout
 
 POCL_PLATFORM = "Portable Computing Language"
@@ -21,7 +22,7 @@ POCL_PLATFORM = "Portable Computing Language"
 PROGRAM_DEFINES = {
     "layout": (),
     "bound_split": ("MAX_LEVEL", "MAX_EYE_SPLITS", "STALL_LEVEL", "LEAF_SIZE", "LEAF_CATMULL", "LEAF_SAMPLES", "REFINE",
-                    "REFINE_TOL", "ZBUF_ATOMIC64"),
+                    "REFINE_TOL", "SUBDIVISION", "ZBUF_ATOMIC64"),
     "sample": ("LEAF_SAMPLES", "ZBUF_ATOMIC64"),
     "shade": ("ZBUF_ATOMIC64", "N_DISTANT", "N_POINT", "HAS_SPECULAR", "TWO_SIDED", "AOV_NORMAL", "AOV_UV", "PIECES"),
 }
@@ -197,6 +198,7 @@ def kernel_defines(scene, options, atomic64, pieces=False):
         "LEAF_SAMPLES": leaf_samples(options.leaf_size),
         "REFINE": bool(options.refine),
         "REFINE_TOL": REFINE_TOL,
+        "SUBDIVISION": SUBDIVISION_FORMS.index(options.subdivision),
         "ZBUF_ATOMIC64": bool(atomic64),
         "N_DISTANT": -1 if every else kinds.count("distant"),
         "N_POINT": -1 if every else kinds.count("point"),

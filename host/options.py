@@ -4,6 +4,7 @@ from dataclasses import dataclass, field, fields
 
 AOV_NAMES = ("normal", "uv")
 ZBUFFER_MODES = ("auto", "atomic64", "two-pass")
+SUBDIVISION_FORMS = ("restriction", "casteljau", "catmull")
 MIN_LEAF_SIZE, MAX_LEAF_SIZE = 1.0 / 64, 16.0  # samples; a leaf writes at most (MAX_LEAF_SIZE + 1)^2 samples
 MAX_BUDGET_MIB = 2**24  # 16 TiB: beyond any device; the pool is capped by the device's allocation limit
 
@@ -32,6 +33,10 @@ class RenderOptions:
     zbuffer: str = _opt("auto", "z-buffer writes: atomic64 (one 64-bit atom_min), two-pass (32-bit "
                                 "depth min, then payload), auto (atomic64 where the device has it)",
                         type=str, choices=ZBUFFER_MODES)
+    subdivision: str = _opt("restriction", "how subpatches are derived: restriction (blossom matrices from "
+                                           "the patch, O(1) each), casteljau or catmull (halvings along the "
+                                           "subpatch's path, O(level); for measurement)",
+                            type=str, choices=SUBDIVISION_FORMS)
     max_level: int = _opt(30, "most halvings of a patch's parameter range in u and in v (1..30)", type=int)
     max_eye_splits: int = _opt(48, "most splits of a subpatch straddling the near plane before it "
                                    "is discarded (and counted)", type=int)
@@ -66,6 +71,8 @@ class RenderOptions:
                                                     and MIN_LEAF_SIZE <= self.leaf_size <= MAX_LEAF_SIZE):
             raise ValueError(f"leaf_size: expected a number in [{MIN_LEAF_SIZE}, {MAX_LEAF_SIZE}] samples, "
                              f"got {self.leaf_size!r}")
+        if self.subdivision not in SUBDIVISION_FORMS:
+            raise ValueError(f"subdivision: expected one of {', '.join(SUBDIVISION_FORMS)}, got {self.subdivision!r}")
         if self.zbuffer not in ZBUFFER_MODES:
             raise ValueError(f"zbuffer: expected one of {', '.join(ZBUFFER_MODES)}, got {self.zbuffer!r}")
         if not (isinstance(self.max_level, int) and 1 <= self.max_level <= 30):

@@ -27,6 +27,63 @@ inline void restrict_component(__global const float* c, const float Su[16], cons
             out[4 * p + q] = t[4 * p] * Sv[4 * q] + t[4 * p + 1] * Sv[4 * q + 1] + t[4 * p + 2] * Sv[4 * q + 2] + t[4 * p + 3] * Sv[4 * q + 3];
 }
 
+/* Halving one component of a net, in place, along u (rows i) or v (columns j), keeping the lower or
+   upper half: de Casteljau's midpoint rule on each of the 4 curves. */
+inline void halve_casteljau(float c[16], int along_u, int upper)
+{
+    int step = along_u ? 4 : 1, stride = along_u ? 1 : 4;
+    for (int r = 0; r < 4; ++r) {
+        int k = r * stride;
+        float b0 = c[k], b1 = c[k + step], b2 = c[k + 2 * step], b3 = c[k + 3 * step];
+        float a01 = 0.5f * (b0 + b1), a12 = 0.5f * (b1 + b2), a23 = 0.5f * (b2 + b3);
+        float m0 = 0.5f * (a01 + a12), m1 = 0.5f * (a12 + a23), m = 0.5f * (m0 + m1);
+        if (upper) { c[k] = m; c[k + step] = m1; c[k + 2 * step] = a23; }
+        else { c[k + step] = a01; c[k + 2 * step] = m0; c[k + 3 * step] = m; }
+    }
+}
+
+/* Catmull's form (thesis chapters 3-4): a cubic as its end values P0, P1 and end second derivatives
+   D0, D1, stored at indices 0, 1, 2, 3. Halving: M = (P0 + P1)/2 - (D0 + D1)/16, and each half's
+   second derivatives are a quarter of the parent's: (P0, M, D0/4, (D0 + D1)/8) and
+   (M, P1, (D0 + D1)/8, D1/4): adds and shifts only. A patch's state is S = T C T^T (value and second
+   derivative at both ends, along u then v); tools/subdiv_error.py derives and checks it. */
+inline void halve_catmull(float c[16], int along_u, int upper)
+{
+    int step = along_u ? 4 : 1, stride = along_u ? 1 : 4;
+    for (int r = 0; r < 4; ++r) {
+        int k = r * stride;
+        float p0 = c[k], p1 = c[k + step], d0 = c[k + 2 * step], d1 = c[k + 3 * step];
+        float m = 0.5f * (p0 + p1) - 0.0625f * (d0 + d1), dm = 0.125f * (d0 + d1);
+        if (upper) { c[k] = m; c[k + 2 * step] = dm; c[k + 3 * step] = 0.25f * d1; }
+        else { c[k + step] = m; c[k + 2 * step] = 0.25f * d0; c[k + 3 * step] = dm; }
+    }
+}
+
+/* Bezier net <-> Catmull state, one direction at a time (T and its inverse on each curve). */
+inline void catmull_from_bezier(float c[16], int along_u)
+{
+    int step = along_u ? 4 : 1, stride = along_u ? 1 : 4;
+    for (int r = 0; r < 4; ++r) {
+        int k = r * stride;
+        float b0 = c[k], b1 = c[k + step], b2 = c[k + 2 * step], b3 = c[k + 3 * step];
+        c[k] = b0; c[k + step] = b3;
+        c[k + 2 * step] = 6.0f * (b0 - 2.0f * b1 + b2);
+        c[k + 3 * step] = 6.0f * (b1 - 2.0f * b2 + b3);
+    }
+}
+
+inline void bezier_from_catmull(float c[16], int along_u)
+{
+    int step = along_u ? 4 : 1, stride = along_u ? 1 : 4;
+    for (int r = 0; r < 4; ++r) {
+        int k = r * stride;
+        float p0 = c[k], p1 = c[k + step], d0 = c[k + 2 * step] * (1.0f / 6.0f), d1 = c[k + 3 * step] * (1.0f / 6.0f);
+        c[k] = p0; c[k + 3 * step] = p1;
+        c[k + step] = (2.0f * p0 + p1 - 2.0f * d0 - d1) * (1.0f / 3.0f);
+        c[k + 2 * step] = (p0 + 2.0f * p1 - d0 - 2.0f * d1) * (1.0f / 3.0f);
+    }
+}
+
 /* The value at the parameter centre (1/2, 1/2): weights (1, 3, 3, 1)/8 in each direction. */
 inline float centre_value(const float c[16])
 {

@@ -16,6 +16,11 @@
                            its exact depth and (u, v), and is written only where the surface
                            reaches it; 0: every sample in the bound gets the leaf's centre
      REFINE_TOL      float REFINE: a Newton residual at most this many samples is a hit
+     SUBDIVISION     0|1|2 how a subpatch's control points are derived from its patch's:
+                           0 restriction matrices (blossoms), O(1) per subpatch (the default);
+                           1 de Casteljau halvings along the rectangle's integer path, O(level);
+                           2 Catmull's adds and shifts along the same path, O(level).
+                           README "Numerical stability" gives the float32 error of each.
      ZBUF_ATOMIC64   0|1   see zbuffer.h
 
    The bound: with every control point in front of the near plane (w > near) the patch lies in the
@@ -53,9 +58,38 @@ inline int samples_in(float lo, float hi, uint n, int* first)
 }
 
 /* Control points of the subpatch [u0, u0+1] 2^-lu x [v0, v0+1] 2^-lv, from the patch's own. */
+inline void halve_path(float c[16], uint u0, uint lu, uint v0, uint lv)
+{
+#if SUBDIVISION == 2
+    catmull_from_bezier(c, 1); catmull_from_bezier(c, 0);
+#endif
+    for (uint k = lu; k-- > 0u;)
+#if SUBDIVISION == 2
+        halve_catmull(c, 1, (u0 >> k) & 1u);
+#else
+        halve_casteljau(c, 1, (u0 >> k) & 1u);
+#endif
+    for (uint k = lv; k-- > 0u;)
+#if SUBDIVISION == 2
+        halve_catmull(c, 0, (v0 >> k) & 1u);
+#else
+        halve_casteljau(c, 0, (v0 >> k) & 1u);
+#endif
+#if SUBDIVISION == 2
+    bezier_from_catmull(c, 1); bezier_from_catmull(c, 0);
+#endif
+}
+
 inline void subpatch(__global const clip_patch* patch, uint u0, uint lu, uint v0, uint lv,
                      float X[16], float Y[16], float W[16])
 {
+#if SUBDIVISION
+    for (int k = 0; k < 16; ++k) { X[k] = patch->x[k]; Y[k] = patch->y[k]; W[k] = patch->w[k]; }
+    halve_path(X, u0, lu, v0, lv);
+    halve_path(Y, u0, lu, v0, lv);
+    halve_path(W, u0, lu, v0, lv);
+    return;
+#endif
     float Su[16], Sv[16];
     restriction_matrix(ldexp((float)u0, -(int)lu), ldexp((float)(u0 + 1u), -(int)lu), Su);
     restriction_matrix(ldexp((float)v0, -(int)lv), ldexp((float)(v0 + 1u), -(int)lv), Sv);

@@ -159,6 +159,18 @@ def test_leaf_size_and_refine_match_float64_reference(teapot, leaf_size, refine)
         assert abs(r.stats.samples_rejected - ref.samples_rejected) <= 0.01 * ref.samples_rejected + 5
 
 
+@pytest.mark.parametrize("form", ["casteljau", "catmull"])
+def test_subdivision_forms_match_float64_reference(teapot, form):
+    """de Casteljau's and Catmull's halvings along each subpatch's path give the frame of the
+    default restriction form, up to float32 ties."""
+    ref = reference.subdivide(teapot, 96, 96)
+    r = _render(teapot, width=96, height=96, aovs=("uv",), subdivision=form)
+    assert ((r.alpha == 1) ^ ref.covered).sum() <= 2
+    both = (r.alpha == 1) & ref.covered
+    assert np.percentile(np.abs(r.z[both] - ref.depth[both]) / ref.depth[both], 99) <= 1e-6
+    assert (r.patch == ref.patch)[both].mean() >= 0.995
+
+
 def test_shading_matches_numpy_at_the_same_hits(teapot):
     r = _render(teapot, width=96, height=96, aovs=("uv", "normal"))
     hit = r.alpha == 1
