@@ -40,10 +40,23 @@ def build_parser():
     r.add_argument("--stats", action="store_true",
                    help="print per-stage device times and subdivision statistics")
     r.add_argument("-q", "--quiet", action="store_true", help="print nothing but warnings and errors")
+    r.add_argument("--verify", action="store_true",
+                   help="also cast the exact float64 ray-traced truth at the same camera (patchcl.truth) "
+                        "and print the measured error of the render against it (patchcl.metrics)")
+    r.add_argument("--verify-max-seconds", type=float, default=300.0, metavar="SECONDS",
+                   help="refuse --verify when the truth is estimated to take longer than this (default: 300)")
     _add_option_flags(r)
     sub.add_parser("devices", help="list OpenCL platforms and devices",
                    description="List OpenCL platforms and devices with the P:D indices that --device "
                                "and PYOPENCL_CTX take.")
+    from . import bench, explain
+    b = sub.add_parser("bench", help="time a scene per stage, per size and per device (and against a peer)",
+                       description=bench.__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    bench.add_arguments(b)
+    e = sub.add_parser("explain", help="show the kernel features, defines and build options of a render",
+                       description=explain.__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    explain.add_arguments(e)
+    _add_option_flags(e)
     return parser
 
 
@@ -78,10 +91,26 @@ def _render(args):
         print(f"patchcl: warning: --aov {','.join(options.aovs)} is written only to .exr files; "
               f"{args.output} gets colour only", file=sys.stderr)
     scene = load_scene(args.scene)
+    if args.verify:
+        from . import truth
+        w, h = options.width or scene.width, options.height or scene.height
+        estimate = truth.estimate_seconds(scene, w, h)
+        if not estimate <= args.verify_max_seconds:
+            raise ValueError(f"--verify: the float64 truth at {w}x{h} would take about {estimate:.0f} s here, "
+                             f"more than --verify-max-seconds {args.verify_max_seconds:g}; verify at a "
+                             f"smaller --width/--height or raise the limit")
+        asked = options.aovs
+        options = dataclasses.replace(options, aovs=tuple(dict.fromkeys(asked + ("normal", "uv"))))
     result = render(scene, options)
-    write_image(args.output, result)
+    write_image(args.output, result, aovs=options.aovs if not args.verify else asked)
     if args.stats:
         print(result.stats.table())
+    if args.verify:
+        from .metrics import compare, format_metrics
+        if not args.quiet:
+            print(f"patchcl: casting the truth at {w}x{h} (about {estimate:.0f} s)", file=sys.stderr)
+        t = truth.cast(scene, w, h, progress=not args.quiet)
+        print(format_metrics(compare(result, t, scene.patches, result.view)))
     if not args.quiet:
         s = result.stats
         print(f"wrote {args.output} ({s.width}x{s.height}, {s.patches} patches, {s.total_ms:.0f} ms on "
@@ -100,6 +129,9 @@ def main(argv=None):
 
     warnings.showwarning = show_warning
     try:
+        if args.command in ("bench", "explain"):
+            from . import bench, explain
+            return (bench if args.command == "bench" else explain).run(args)
         return _devices() if args.command == "devices" else _render(args)
     except (SceneError, ValueError, OSError, RenderError) as e:
         print(f"patchcl: error: {e}", file=sys.stderr)

@@ -87,6 +87,17 @@ def _bicubic(c, s, t):
             np.einsum("ni,nj,nij->n", Bs, Dt, c))
 
 
+def net_folds(X, Y, W):
+    """Whether each projected control net (N, 16) has triangles of both orientations
+    (bound_split.cl: net_folds)."""
+    P = np.stack([X, Y, W], -1).reshape(-1, 4, 4, 3)
+    p, q, r, o = P[:, :3, :3], P[:, 1:, :3], P[:, :3, 1:], P[:, 1:, 1:]
+    d1 = (p * np.cross(q - p, r - p)).sum(-1).reshape(len(P), -1)
+    d2 = (o * np.cross(r - o, q - o)).sum(-1).reshape(len(P), -1)
+    d = np.concatenate([d1, d2], 1)
+    return (d > 0).any(1) & (d < 0).any(1)
+
+
 def refine_samples(X, Y, W, sx, sy, near, iterations=12, margin=0.5):
     """Newton on the leaf nets (X, Y, W: (N, 16)) for the (s, t) projecting onto samples (sx, sy)
     (bound_split.cl: refine_sample). Returns (hit, s, t, depth, residual in samples)."""
@@ -151,7 +162,10 @@ def subdivide(scene, width, height, max_level=30, max_eye_splits=48, leaf_size=1
         cls[todo & ((ni == 0) | (nj == 0))] = 1
         todo &= cls == -1
         size = np.maximum(xmax - xmin, ymax - ymin)
-        leaf = todo & ((size <= leaf_size) | ((leaf_size >= 1) & (ni == 1) & (nj == 1)))
+        small = size <= leaf_size
+        if refine:
+            small &= (size <= 1) | ~net_folds(X, Y, W)
+        leaf = todo & (small | ((leaf_size >= 1) & (ni == 1) & (nj == 1)))
         cls[leaf] = 0
         todo &= ~leaf
         eye_cases = todo & straddle

@@ -596,7 +596,13 @@ class _SceneReader:
         up = _vec3(f.get("up", (0.0, 0.0, 1.0)), "camera.up")
         fov_y = _number(f.get("fov_y", 40.0), "camera.fov_y", lo=0, hi=180, lo_open=True, hi_open=True)
         near = _number(f.get("near", 0.01), "camera.near", lo=0, lo_open=True)
-        view = _unit(np.subtract(look_at, eye))
+        with np.errstate(over="ignore"):
+            offset = np.subtract(look_at, eye)
+        if not np.isfinite(offset).all():
+            # Each is finite, their difference is not: the view direction cannot be computed.
+            raise _Invalid("camera.look_at", f"look_at - eye is beyond float64 range (eye {_describe(eye)}, "
+                                             f"look_at {_describe(look_at)})")
+        view = _unit(offset)
         if view is None:
             raise _Invalid("camera.look_at", f"must differ from camera.eye, both are {_describe(eye)}")
         up_unit = _unit(up)
@@ -700,7 +706,14 @@ class _SceneReader:
         else:
             raise _Invalid(where, 'needs one of "bpt" (a .bpt file) or "patches" (inline control points)')
         if matrix is not None:
-            patches = _apply_transform(matrix, patches)
+            with np.errstate(over="ignore", invalid="ignore"):
+                patches = _apply_transform(matrix, patches)
+            bad = ~np.isfinite(patches).all(axis=-1)
+            if bad.any():
+                k, i, j = (int(n) for n in np.argwhere(bad)[0])
+                raise _Invalid(_key(where, "transform"), f"moves control point [{i}][{j}] of patch {k} beyond "
+                                                         f"float64 range ({int(bad.any(axis=(1, 2)).sum())} such "
+                                                         f"patches)")
         return name, material, patches
 
     @staticmethod

@@ -86,7 +86,9 @@ def subdivide(queue, programs, clip_g, n_patches, ws, hs, near, zbuf_g, zrec_g, 
 
     mf = cl.mem_flags
     pool_g = cl.Buffer(ctx, mf.READ_WRITE, capacity * WORK_ITEM.itemsize)
-    slots_g = cl.Buffer(ctx, mf.READ_WRITE, max(1, max_chunk) * slots_per_item * LEAF_SLOT.itemsize)
+    slot_bytes = slots_per_item * LEAF_SLOT.itemsize
+    slots_cap = max(1, min(max_chunk, 2 * n_patches, 2**16))  # grown as chunks grow, up to max_chunk
+    slots_g = cl.Buffer(ctx, mf.READ_WRITE, slots_cap * slot_bytes)
     top_g = cl.Buffer(ctx, mf.READ_WRITE, 4)
     n_stats = len(STAT_NAMES) + len(EXTRA_STATS)
     stats_g = cl.Buffer(ctx, mf.READ_WRITE, 4 * n_stats)
@@ -112,6 +114,9 @@ def subdivide(queue, programs, clip_g, n_patches, ws, hs, near, zbuf_g, zrec_g, 
         if top + 2 * k > capacity:
             raise RuntimeError(f"internal error: the chunk schedule overran the pool at level {level}")
         first = top - k
+        if k > slots_cap:
+            slots_cap = min(max_chunk, max(k, 2 * slots_cap))
+            slots_g = cl.Buffer(ctx, mf.READ_WRITE, slots_cap * slot_bytes)
         top_np[0] = top
         cl.enqueue_copy(queue, top_g, top_np)
         gsize = _round_up(k, wg)
@@ -164,5 +169,5 @@ def subdivide(queue, programs, clip_g, n_patches, ws, hs, near, zbuf_g, zrec_g, 
     stats.samples_written = int(extra["samples_written"])
     stats.samples_rejected = int(extra["samples_rejected"])
     stats.max_error_samples = float(extra["max_error_bits"].view(np.float32))
-    stats.peak_bytes = stats.peak_items * item + max_chunk * slots_per_item * LEAF_SLOT.itemsize
+    stats.peak_bytes = stats.peak_items * item + slots_cap * slot_bytes
     return stats

@@ -124,6 +124,25 @@ inline int bound_stalled(__global const clip_patch* patch, work_item it, uint lu
     return !(size <= 0.9f * up);
 }
 
+/* Whether the projected control net turns over: its triangles (two per cell of the net) have both
+   orientations on screen, the sign of det[p, q - p, r - p] in raster-homogeneous (X, Y, W) where
+   W > 0. A subpatch with a silhouette (a fold of its image) always does; where none does the image
+   is one sheet, so Newton from the centre finds the only surface point behind each sample. */
+inline int net_folds(const float X[16], const float Y[16], const float W[16])
+{
+    int pos = 0, neg = 0;
+    for (int i = 0; i < 3; ++i)
+        for (int j = 0; j < 3; ++j) {
+            int k = 4 * i + j;
+            float3 p = (float3)(X[k], Y[k], W[k]), q = (float3)(X[k + 4], Y[k + 4], W[k + 4]);
+            float3 r = (float3)(X[k + 1], Y[k + 1], W[k + 1]), o = (float3)(X[k + 5], Y[k + 5], W[k + 5]);
+            float d1 = dot(p, cross(q - p, r - p)), d2 = dot(o, cross(r - o, q - o));
+            pos |= d1 > 0.0f || d2 > 0.0f;
+            neg |= d1 < 0.0f || d2 < 0.0f;
+        }
+    return pos && neg;
+}
+
 /* The samples a leaf's bound holds: columns [i0, i0 + ni), rows [j0, j0 + nj). */
 typedef struct { int i0, j0, ni, nj; } sample_box;
 
@@ -172,8 +191,14 @@ inline int classify(__global const clip_patch* patch, work_item it, uint ws, uin
     if (ni == 0 || nj == 0)
         return CLS_EMPTY;
     float size = fmax(xmax - xmin, ymax - ymin);
+    /* With refinement a bound wider than one sample must also hold one sheet of surface. */
+#if REFINE
+    if (size <= LEAF_SIZE && (size <= 1.0f || !net_folds(X, Y, W)))
+        return CLS_LEAF;
+#else
     if (size <= LEAF_SIZE)
         return CLS_LEAF;
+#endif
 #if LEAF_CATMULL
     if (ni == 1 && nj == 1)
         return CLS_LEAF;

@@ -1,0 +1,174 @@
+#!/usr/bin/env python3
+"""Error against run time: sweep the knobs that trade one for the other, measure both.
+
+    python tools/error_vs_time.py                                   # teapot, teacup, teaspoon at 512x512
+    python tools/error_vs_time.py --scenes scenes/teapot.json --size 256 --runs 3 --out /tmp/evt
+
+For each scene the exact float64 ray-cast truth (patchcl.truth) is cast once; then every setting
+(leaf size t in samples x Newton refinement off/on) is rendered --runs times after one warm-up,
+its median total time taken (patchcl.render wall time, program builds excluded), and its error
+measured against the truth (patchcl.metrics). Writes OUT.csv, OUT.md (one table per scene) and
+OUT.png (log-log error against time, one panel per metric, the Pareto front of each scene drawn
+as a line: the settings no other setting beats in both time and that error). Times are from one
+run of this script on one machine; compare them only with each other.
+"""
+import argparse
+import csv
+import statistics
+import sys
+from pathlib import Path
+
+import numpy as np
+
+import patchcl
+from patchcl import metrics, truth
+
+ROOT = Path(__file__).resolve().parents[1]
+SCENES = [ROOT / "scenes" / f"{name}.json" for name in ("teapot", "teacup", "teaspoon")]
+LEAF_SIZES = (8.0, 4.0, 2.0, 1.0, 0.5, 0.25)
+# (column, what it is): the errors plotted, smaller is better
+PLOTTED = [("geometric_p99_px", "geometric error p99 (px)"), ("depth_rel_p99", "depth relative error p99"),
+           ("coverage_mismatch", "coverage mismatches (samples)"), ("normal_p99_deg", "normal error p99 (deg)")]
+
+
+def row_of(scene_name, size, leaf_size, refine, times, m, stats):
+    c = m["coverage"]
+    return {
+        "scene": scene_name, "size": size, "leaf_size": leaf_size, "refine": int(refine),
+        "median_ms": statistics.median(times), "min_ms": min(times), "max_ms": max(times),
+        "subpatches": sum(stats.items_per_level), "samples_written": stats.samples_written,
+        "bound_px": stats.error_bound_px, "measured_max_px": stats.max_error_px,
+        "ours_only_sil": c["ours_only_silhouette"], "ours_only_int": c["ours_only_interior"],
+        "truth_only_sil": c["truth_only_silhouette"], "truth_only_int": c["truth_only_interior"],
+        "coverage_mismatch": sum(c[k] for k in ("ours_only_silhouette", "ours_only_interior",
+                                                 "truth_only_silhouette", "truth_only_interior")),
+        "silhouette_px": m["silhouette_adjacent_pixels"],
+        "depth_rel_p99": m["depth_rel"]["p99"], "depth_rel_max": m["depth_rel"]["max"],
+        "normal_p99_deg": m["normal_deg"]["p99"], "normal_max_deg": m["normal_deg"]["max"],
+        "geometric_p99_px": m["geometric_px"]["p99"], "geometric_max_px": m["geometric_px"]["max"],
+        "psnr_db": m["image"]["psnr_db"], "max_abs": m["image"]["max_abs"],
+    }
+
+
+def pareto(points):
+    """Indices of the points (time, error) that no other point beats in both (ties kept)."""
+    front = []
+    for k, (t, e) in enumerate(points):
+        if not any((t2 <= t and e2 <= e) and (t2 < t or e2 < e) for t2, e2 in points):
+            front.append(k)
+    return sorted(front, key=lambda k: points[k][0])
+
+
+def sweep(scene_path, size, runs, leaf_sizes, device, log):
+    scene = patchcl.load_scene(scene_path)
+    name = Path(scene_path).stem
+    log(f"{name}: casting the truth at {size}x{size} ...")
+    t = truth.cast(scene, size, size)
+    log(f"{name}: truth took {t.seconds:.1f} s")
+    rows = []
+    for refine in (False, True):
+        for leaf_size in leaf_sizes:
+            options = patchcl.RenderOptions(width=size, height=size, aovs=("normal", "uv"), leaf_size=leaf_size,
+                                            refine=refine, device=device)
+            result = patchcl.render(scene, options)          # warm-up (kernel builds)
+            times = []
+            for _ in range(runs):
+                result = patchcl.render(scene, options)
+                times.append(result.stats.total_ms)
+            m = metrics.compare(result, t, scene.patches, result.view)
+            rows.append(row_of(name, size, leaf_size, refine, times, m, result.stats))
+            r = rows[-1]
+            log(f"  t={leaf_size:<5g} refine={int(refine)}  {r['median_ms']:8.1f} ms  geometric p99 "
+                f"{r['geometric_p99_px']:.2e} px  depth p99 {r['depth_rel_p99']:.2e}  coverage "
+                f"{r['coverage_mismatch']} ({r['ours_only_int'] + r['truth_only_int']} interior)")
+    return rows
+
+
+def _fmt(v):
+    if isinstance(v, float):
+        return f"{v:.3g}"
+    return str(v)
+
+
+def markdown(rows):
+    cols = [("leaf_size", "t"), ("refine", "refine"), ("median_ms", "ms (median)"),
+            ("geometric_p99_px", "geom p99 px"), ("geometric_max_px", "geom max px"),
+            ("depth_rel_p99", "depth p99"), ("normal_p99_deg", "normal p99 deg"),
+            ("ours_only_sil", "ours-only sil"), ("truth_only_sil", "truth-only sil"),
+            ("ours_only_int", "ours-only int"), ("truth_only_int", "truth-only int"),
+            ("psnr_db", "PSNR dB"), ("pareto", "Pareto")]
+    out = []
+    for scene in dict.fromkeys(r["scene"] for r in rows):
+        rs = [r for r in rows if r["scene"] == scene]
+        out += [f"### {scene}, {rs[0]['size']}x{rs[0]['size']} ({rs[0]['silhouette_px']} silhouette-adjacent px)", "",
+                "| " + " | ".join(h for _, h in cols) + " |", "|" + "---|" * len(cols)]
+        for r in rs:
+            out.append("| " + " | ".join(_fmt(r.get(k, "")) for k, _ in cols) + " |")
+        out.append("")
+    return "\n".join(out)
+
+
+def plot(rows, path):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, axes = plt.subplots(1, len(PLOTTED), figsize=(5 * len(PLOTTED), 4.2))
+    for ax, (key, label) in zip(axes, PLOTTED):
+        for k, scene in enumerate(dict.fromkeys(r["scene"] for r in rows)):
+            rs = [r for r in rows if r["scene"] == scene and r[key] is not None]
+            floor = 1e-9 if key != "coverage_mismatch" else 0.5   # log axes: zero drawn at the floor
+            pts = [(r["median_ms"], max(r[key], floor)) for r in rs]
+            colour = f"C{k}"
+            for r, (t, e) in zip(rs, pts):
+                ax.scatter(t, e, color=colour, marker="o" if r["refine"] else "x", s=28)
+                ax.annotate(f"{r['leaf_size']:g}", (t, e), fontsize=6, xytext=(2, 2), textcoords="offset points")
+            front = pareto(pts)
+            ax.plot([pts[i][0] for i in front], [pts[i][1] for i in front], color=colour, lw=1, label=scene)
+        ax.set_xscale("log"); ax.set_yscale("log")
+        ax.set_xlabel("median render time (ms)"); ax.set_ylabel(label)
+        ax.grid(True, which="both", lw=0.3)
+    axes[0].legend(title="Pareto front; o refine, x not; label t", fontsize=7, title_fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--scenes", nargs="+", default=[str(p) for p in SCENES], help="scene files (default: teapot, teacup, teaspoon)")
+    ap.add_argument("--size", type=int, default=512, help="image width and height (default 512)")
+    ap.add_argument("--runs", type=int, default=5, help="timed renders per setting after one warm-up (default 5)")
+    ap.add_argument("--leaf-sizes", default=",".join(f"{t:g}" for t in LEAF_SIZES),
+                    help="comma-separated leaf sizes t in samples (default %(default)s)")
+    ap.add_argument("--device", default=None, help="OpenCL device, as patchcl render --device")
+    ap.add_argument("--out", default="error_vs_time", help="output prefix: OUT.csv, OUT.md, OUT.png")
+    ap.add_argument("-q", "--quiet", action="store_true", help="no progress lines")
+    args = ap.parse_args(argv)
+    if args.size < 1 or args.runs < 1:
+        ap.error("--size and --runs must be positive")
+    try:
+        leaf_sizes = [float(x) for x in args.leaf_sizes.split(",") if x.strip()]
+    except ValueError:
+        ap.error(f"--leaf-sizes {args.leaf_sizes!r}: expected numbers separated by commas")
+    log = (lambda msg: None) if args.quiet else (lambda msg: print(msg, file=sys.stderr, flush=True))
+    rows = []
+    for path in args.scenes:
+        rows += sweep(path, args.size, args.runs, leaf_sizes, args.device, log)
+    for scene in dict.fromkeys(r["scene"] for r in rows):
+        rs = [r for r in rows if r["scene"] == scene]
+        front = set(pareto([(r["median_ms"], r["geometric_p99_px"]) for r in rs]))
+        for k, r in enumerate(rs):
+            r["pareto"] = "yes" if k in front else ""
+    out = Path(args.out)
+    with open(out.with_suffix(".csv"), "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    out.with_suffix(".md").write_text(markdown(rows) + "\n")
+    plot(rows, out.with_suffix(".png"))
+    print(markdown(rows))
+    print(f"wrote {out.with_suffix('.csv')}, {out.with_suffix('.md')}, {out.with_suffix('.png')}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
