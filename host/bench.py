@@ -258,10 +258,6 @@ def bench_device(scene, spec, args, base):
         row["sizes"].append(entry)
     if args.reference_size:
         row["reference"] = bench_reference(scene, spec, args, base)
-    if args.latency:
-        _say(args, f"{row['device'].split(' (')[0]}: first-render latency in fresh processes (cold, cached)")
-        row["latency"] = first_render_latency(args.scene, dataclasses.replace(
-            base, width=args.sizes[0][0], height=args.sizes[0][1], device=spec))
     return row, results
 
 
@@ -540,8 +536,13 @@ def bench(scene, args, base):
             continue
         report["devices"].append(row)
         results.update({(spec, size): r for size, r in res.items()})
-    if args.peers:
+    if args.peers:      # right after our runs, so that the ratios come from runs close in time
         report["peers"] = bench_peers(scene, args, base, [d for d in report["devices"] if "sizes" in d], results)
+    for row in report["devices"]:
+        if args.latency and "sizes" in row:
+            _say(args, f"{row['device'].split(' (')[0]}: first-render latency in fresh processes (cold, cached)")
+            row["latency"] = first_render_latency(args.scene, dataclasses.replace(
+                base, width=args.sizes[0][0], height=args.sizes[0][1], device=row["spec"]))
     return report
 
 

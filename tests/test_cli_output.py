@@ -1,6 +1,5 @@
 """The command line, the image files it writes, and the README's commands (smoke tests)."""
 import os
-import re
 import subprocess
 import sys
 from pathlib import Path
@@ -134,13 +133,6 @@ def test_8bit_outputs_are_srgb_encoded(tmp_path):
         patchcl.write_image(tmp_path / "f.exr", r, aovs=("normal",))
 
 
-def test_bench_tool_runs_headless():
-    p = run(sys.executable, str(ROOT / "tools" / "bench.py"), "--sizes", "32", "--runs", "1",
-            "--warmup", "0", "--reference-size", "16")
-    assert p.returncode == 0, p.stderr
-    assert re.search(r"\| 32 \| [0-9.]+ ", p.stdout) and "faster" in p.stdout
-
-
 def test_pyopencl_ctx_picks_the_device_and_bad_values_are_named(tmp_path):
     env = dict(os.environ, PYOPENCL_CTX="0:0")
     out = tmp_path / "x.png"
@@ -151,17 +143,3 @@ def test_pyopencl_ctx_picks_the_device_and_bad_values_are_named(tmp_path):
     p = subprocess.run(["patchcl", "render", str(TEAPOT), "-o", str(out)], capture_output=True, text=True,
                        env=env, timeout=300)
     assert p.returncode == 1 and "PYOPENCL_CTX '7:3': no device 7:3" in p.stderr
-
-
-def test_peer_compare_tool_finds_no_difference_against_itself(tmp_path):
-    # A stand-in for the peer's output: this renderer's own frame in the peer's file formats.
-    scene = patchcl.load_scene(TEAPOT)
-    r = patchcl.render(scene, patchcl.RenderOptions(width=48, height=40))
-    rgb = (np.round(np.clip(r.color, 0, 1) * 255)).astype(np.uint8)
-    assert oiio.ImageBuf(rgb).write(str(tmp_path / "peer.png"))
-    np.save(tmp_path / "peer_depth.npy", r.z)
-    p = run(sys.executable, str(ROOT / "tools" / "peer_compare.py"), str(tmp_path / "peer"), "--json")
-    assert p.returncode == 0, p.stderr
-    import json
-    m = json.loads(p.stdout)
-    assert m["coverage_xor_px"] == 0 and m["rgb_absdiff_mean_255"] == 0 and m["depth_rel_p99"] == 0

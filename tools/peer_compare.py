@@ -16,23 +16,13 @@ import numpy as np
 import OpenImageIO as oiio
 
 import patchcl
+from patchcl.bench import peer_metrics
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def compare(ours, peer_rgb, peer_depth):
-    """Differences of a RenderResult against a peer's 8-bit linear RGB and depth arrays."""
-    mine = np.round(np.clip(ours.color, 0, 1) * 255)
-    cov_a, cov_b = np.isfinite(ours.z), np.isfinite(peer_depth)
-    both = cov_a & cov_b
-    diff = np.abs(mine - np.round(peer_rgb * 255))[both].max(-1)
-    rel = np.abs(ours.z[both] - peer_depth[both]) / peer_depth[both]
-    pct = lambda a, q: float(np.percentile(a, q)) if a.size else 0.0
-    return {"coverage_ours": float(cov_a.mean()), "coverage_peer": float(cov_b.mean()),
-            "coverage_xor_px": int((cov_a ^ cov_b).sum()), "coverage_ours_only_px": int((cov_a & ~cov_b).sum()),
-            "rgb_absdiff_mean_255": float(diff.mean()) if diff.size else 0.0,
-            "rgb_frac_px_gt8": float((diff > 8).mean()) if diff.size else 0.0,
-            "depth_rel_mean": float(rel.mean()) if rel.size else 0.0, "depth_rel_p99": pct(rel, 99)}
+# The comparison lives in patchcl.bench (patchcl bench --peers uses it too).
+compare = peer_metrics
 
 
 def main(argv=None):
