@@ -1,9 +1,10 @@
 """OpenCL devices and programs: device choice, the one defines dict, and the program cache.
 
 Every specialisation of the kernels flows through kernel_defines(); each kernel file is built with
-the subset of those defines it reads (PROGRAM_DEFINES), once per context and defines. pyopencl keeps
-built binaries on disk as well (its cache under ~/.cache/pyopencl, keyed by source, included
-headers, options and device), so a later process skips the compiler.
+the subset of those defines it reads (PROGRAM_DEFINES), once per context and defines. Across
+processes the driver keeps built binaries: PoCL in its kernel cache ($POCL_CACHE_DIR, else
+~/.cache/pocl/kcache, one compiled kernel per work-group size, made at first launch), NVIDIA in
+~/.nv/ComputeCache; pyopencl leaves caching to such drivers (`patchcl explain` says where).
 """
 import functools
 import importlib.resources

@@ -21,10 +21,10 @@ class RenderOptions:
                                     "'patchcl devices'), or a piece of the platform or device name; "
                                     "default: PYOPENCL_CTX if set, else PoCL's CPU device", type=str)
     aovs: tuple = _opt((), "extra outputs, comma-separated: normal (N.x N.y N.z), uv (patch u v)")
-    leaf_size: float = _opt(1.0, "leaf test: subdivide until a subpatch's screen bound is at most this many "
+    leaf_size: float = _opt(8.0, "leaf test: subdivide until a subpatch's screen bound is at most this many "
                                  "samples wide (1 = Catmull's test: a bound holding one sample is a leaf "
                                  "too); a leaf writes every sample its bound holds", type=float)
-    refine: bool = _opt(False, "Newton refinement at each leaf: solve for the (u, v) that projects exactly "
+    refine: bool = _opt(True, "Newton refinement at each leaf: solve for the (u, v) that projects exactly "
                                "onto each sample, for exact depth, normal and (u, v), and an in/out decision "
                                "at silhouettes")
     budget_mib: float = _opt(256.0, "device memory for the subdivision worklist, in MiB; larger "

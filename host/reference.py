@@ -121,8 +121,12 @@ def refine_samples(X, Y, W, sx, sy, near, iterations=12, margin=0.5):
     return hit, a, b, w, err
 
 
-def subdivide(scene, width, height, max_level=30, max_eye_splits=48, leaf_size=1.0, refine=False):
-    """Catmull subdivision of the scene into a z-buffer (kernels/bound_split.cl + sample.cl)."""
+def subdivide(scene, width, height, max_level=30, max_eye_splits=48, leaf_size=None, refine=None):
+    """Catmull subdivision of the scene into a z-buffer (kernels/bound_split.cl + sample.cl);
+    leaf_size and refine default to RenderOptions' defaults."""
+    from .options import RenderOptions
+    leaf_size = RenderOptions.leaf_size if leaf_size is None else leaf_size
+    refine = RenderOptions.refine if refine is None else refine
     view = make_view(scene.camera, width, height)
     pieces = make_pieces(scene.patches, view)
     clip = clip_points(pieces.ctrl, view)

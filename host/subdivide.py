@@ -20,6 +20,7 @@ from .records import EXTRA_STATS, LEAF_SLOT, STAT_NAMES, WORK_ITEM
 
 PROGRESS_SECONDS = 0.5  # --progress prints at most this often
 MIN_BUDGET_ITEMS = 4096  # the smallest pool worth launching kernels for
+POOL_MEMORY_FRACTION = 0.4  # of the device's global memory at most (the frame buffers take up to 0.5)
 
 
 class RenderError(RuntimeError):
@@ -69,10 +70,13 @@ def subdivide(queue, programs, clip_g, n_patches, ws, hs, near, zbuf_g, zrec_g, 
     ctx = queue.context
     stats = SubdivisionStats(bytes_budget=int(options.budget_mib * 2**20))
     slots_per_item = leaf_samples(options.leaf_size)
+    # The pool within a share of the device's memory too, next to the frame buffers.
+    stats.bytes_budget = min(stats.bytes_budget, int(POOL_MEMORY_FRACTION * ctx.devices[0].global_mem_size))
     capacity, max_chunk = schedule(stats.bytes_budget, ctx.devices[0].max_mem_alloc_size, n_patches,
                                    options.max_level, slots_per_item)
     if capacity < MIN_BUDGET_ITEMS + n_patches or max_chunk < 1:
-        need = (MIN_BUDGET_ITEMS + n_patches) * (WORK_ITEM.itemsize + slots_per_item * LEAF_SLOT.itemsize)
+        depth = 2 * options.max_level + 4
+        need = (MIN_BUDGET_ITEMS + n_patches) * (WORK_ITEM.itemsize + slots_per_item * LEAF_SLOT.itemsize / depth)
         raise BudgetError(f"budget_mib {options.budget_mib:g} is too small for {n_patches} patches: "
                           f"use at least {need / 2**20:.3f}")
     # Subdivision that examines more subpatches than this has lost its way (bounds that float32

@@ -114,9 +114,10 @@ def test_closed_cube_seen_from_a_corner_has_no_holes():
 
 
 def test_teapot_matches_float64_reference(teapot):
+    """Catmull's own test (a leaf's bound holds one sample, its centre written) leaf for leaf."""
     size = 128
-    ref = reference.subdivide(teapot, size, size)
-    r = _render(teapot, width=size, height=size, aovs=("uv", "normal"))
+    ref = reference.subdivide(teapot, size, size, leaf_size=1.0, refine=False)
+    r = _render(teapot, width=size, height=size, aovs=("uv", "normal"), leaf_size=1.0, refine=False)
     dev_cov, ref_cov = r.alpha == 1, ref.covered
     mismatch = dev_cov ^ ref_cov
     assert mismatch.sum() <= 0.002 * ref_cov.sum()
@@ -225,7 +226,7 @@ def test_bit_identical_across_runs_work_group_sizes_and_zbuffer_modes(teapot):
 
 def test_tiny_budget_gives_the_identical_image(teapot):
     big = _render(teapot, width=200, height=200, aovs=("uv",))
-    small = _render(teapot, width=200, height=200, aovs=("uv",), budget_mib=0.08)
+    small = _render(teapot, width=200, height=200, aovs=("uv",), budget_mib=0.2)
     assert small.stats.chunks > 3 * len(small.stats.items_per_level)
     assert small.stats.peak_worklist_bytes <= small.stats.budget_bytes
     for a, b in ((big.color, small.color), (big.z, small.z), (big.patch, small.patch), (big.uv, small.uv)):
@@ -244,7 +245,7 @@ def test_statistics_count_what_happened():
     c = r.stats.counts
     assert r.stats.pieces_culled == 2 and r.stats.pieces == 2 == r.stats.items_per_level[0]
     assert c["behind_eye"] >= 1 and c["offscreen"] >= 1 and c["eye_splits"] >= 1
-    assert c["leaves"] >= 21 * 21 and r.stats.covered_pixels >= 21 * 21
+    assert r.stats.samples_written >= 21 * 21 and r.stats.covered_pixels >= 21 * 21
 
 
 def test_empty_scene_renders_background():
@@ -331,8 +332,8 @@ def test_huge_patch_near_the_eye_matches_reference(half_width):
     so the host splits it into float64 pieces; then nothing is discarded and coverage and depth
     match the float64 reference."""
     scene = _ground(half_width)
-    ref = reference.subdivide(scene, 128, 128)
-    r = _render(scene, aovs=("uv",))
+    ref = reference.subdivide(scene, 128, 128, leaf_size=1.0, refine=False)
+    r = _render(scene, aovs=("uv",), leaf_size=1.0, refine=False)
     assert r.stats.pieces > 1 and r.stats.counts["precision_limit"] == 0
     assert np.array_equal(r.alpha == 1, ref.covered)
     both = ref.covered
@@ -359,9 +360,9 @@ def test_magnification_beyond_float32_is_resolved_by_float64_pieces(teapot, fov_
 
 
 def test_depth_limit_is_counted_like_the_reference_and_warned(teapot):
-    ref = reference.subdivide(teapot, 64, 64, max_level=3)
+    ref = reference.subdivide(teapot, 64, 64, max_level=3, leaf_size=1.0, refine=False)
     with pytest.warns(patchcl.RenderWarning, match="at the depth limit"):
-        r = _render(teapot, width=64, height=64, max_level=3)
+        r = _render(teapot, width=64, height=64, max_level=3, leaf_size=1.0, refine=False)
     assert r.stats.counts["depth_limit"] == ref.counts["depth_limit"] > 0
     assert np.array_equal(r.alpha == 1, ref.covered)
 
