@@ -133,12 +133,12 @@ typedef struct {
     float3 p, pu, pv, puu, puv, pvv;
 } patch_jet;
 
+/* Position and first derivatives; the second ones (second_derivatives) only where needed. */
 inline patch_jet evaluate_jet(const float3 c[16], float u, float v)
 {
     float Bu[4], Bv[4], Du[3], Dv[3];
     bernstein3(u, Bu); bernstein3(v, Bv);
     bernstein2(u, Du); bernstein2(v, Dv);
-    float Eu[2] = {1.0f - u, u}, Ev[2] = {1.0f - v, v};
     patch_jet r;
     r.p = r.pu = r.pv = r.puu = r.puv = r.pvv = (float3)(0.0f);
     for (int i = 0; i < 4; ++i)
@@ -150,17 +150,27 @@ inline patch_jet evaluate_jet(const float3 c[16], float u, float v)
     for (int i = 0; i < 4; ++i)
         for (int j = 0; j < 3; ++j)
             r.pv += (Bu[i] * Dv[j]) * (c[4 * i + j + 1] - c[4 * i + j]);
+    r.pu *= 3.0f; r.pv *= 3.0f;
+    return r;
+}
+
+inline void second_derivatives(const float3 c[16], float u, float v, patch_jet* r)
+{
+    float Bu[4], Bv[4], Du[3], Dv[3];
+    bernstein3(u, Bu); bernstein3(v, Bv);
+    bernstein2(u, Du); bernstein2(v, Dv);
+    float Eu[2] = {1.0f - u, u}, Ev[2] = {1.0f - v, v};
+    r->puu = r->puv = r->pvv = (float3)(0.0f);
     for (int i = 0; i < 2; ++i)
         for (int j = 0; j < 4; ++j)
-            r.puu += (Eu[i] * Bv[j]) * (c[4 * (i + 2) + j] - 2.0f * c[4 * (i + 1) + j] + c[4 * i + j]);
+            r->puu += (Eu[i] * Bv[j]) * (c[4 * (i + 2) + j] - 2.0f * c[4 * (i + 1) + j] + c[4 * i + j]);
     for (int i = 0; i < 4; ++i)
         for (int j = 0; j < 2; ++j)
-            r.pvv += (Bu[i] * Ev[j]) * (c[4 * i + j + 2] - 2.0f * c[4 * i + j + 1] + c[4 * i + j]);
+            r->pvv += (Bu[i] * Ev[j]) * (c[4 * i + j + 2] - 2.0f * c[4 * i + j + 1] + c[4 * i + j]);
     for (int i = 0; i < 3; ++i)
         for (int j = 0; j < 3; ++j)
-            r.puv += (Du[i] * Dv[j]) * (c[4 * (i + 1) + j + 1] - c[4 * (i + 1) + j] - c[4 * i + j + 1] + c[4 * i + j]);
-    r.pu *= 3.0f; r.pv *= 3.0f; r.puu *= 6.0f; r.pvv *= 6.0f; r.puv *= 9.0f;
-    return r;
+            r->puv += (Du[i] * Dv[j]) * (c[4 * (i + 1) + j + 1] - c[4 * (i + 1) + j] - c[4 * i + j + 1] + c[4 * i + j]);
+    r->puu *= 6.0f; r->pvv *= 6.0f; r->puv *= 9.0f;
 }
 
 /* normalize(dP/du x dP/dv). Where it vanishes (a collapsed edge: the teapot's lid and bottom poles)
@@ -171,6 +181,7 @@ inline float3 surface_normal(patch_jet j, float u, float v, const float3 c[16])
     float3 n = cross(j.pu, j.pv);
     float scale = dot(j.pu, j.pu) * dot(j.pv, j.pv);
     if (!(dot(n, n) > 1e-12f * scale) || scale == 0.0f) {
+        second_derivatives(c, u, v, &j);
         float su = u < 0.5f ? 1.0f : -1.0f, sv = v < 0.5f ? 1.0f : -1.0f;
         n = su * (cross(j.puu, j.pv) + cross(j.pu, j.puv)) + sv * (cross(j.puv, j.pv) + cross(j.pu, j.pvv));
     }
