@@ -12,7 +12,7 @@
      LEAF_SIZE       float the leaf test: a bound at most this many samples wide is a leaf
      LEAF_CATMULL    0|1   so is a bound holding one sample (Catmull's test; on where LEAF_SIZE >= 1)
      LEAF_SAMPLES    uint  most samples one leaf writes (host/device.py: leaf_samples)
-     REFINE          0|1   1: each sample of a leaf is solved for by Newton (refine_sample), giving
+     REFINE          0|1   1: each sample of a leaf is solved for by Newton (refine8), giving
                            its exact depth and (u, v), and is written only where the surface
                            reaches it; 0: every sample in the bound gets the leaf's centre
      REFINE_TOL      float REFINE: a Newton residual at most this many samples is a hit
@@ -225,39 +225,69 @@ inline int classify(__global const clip_patch* patch, work_item it, uint ws, uin
 #define REFINE_MARGIN 0.5f   /* a root this far outside the leaf's rectangle still counts (its
                                 neighbour, whose bound also holds the sample, finds it too) */
 
-/* Newton on (s, t) in the leaf's rectangle for the surface point that projects onto the sample
-   (sx, sy): the zero of F = X - sx W, G = Y - sy W, both bicubic in the leaf's own control points.
-   Returns 1 with the depth W(s, t) and the residual in samples where it converged onto the part
-   of the patch in front of the near plane, else 0. */
-inline int refine_sample(const float X[16], const float Y[16], const float W[16], float sx, float sy,
-                         float near, float* s, float* t, float* depth, float* err)
+/* Newton on (s, t) in the leaf's rectangle for the surface points that project onto 8 samples at
+   once (sx, sy: one lane each, so that the arithmetic is SIMD even where the compiler does not
+   vectorise across work-items): the zeros of F = X - sx W, G = Y - sy W, bicubic in the leaf's own
+   control points. A lane stops after a step below 1e-4 of the leaf (the next one would be below
+   float32 rounding). Sets s, t, the depth W(s, t) and the residual in samples; returns the lanes
+   (-1) that converged onto the part of the patch in front of the near plane. */
+typedef float8 lanes;
+typedef int8 lane_mask;
+
+inline void bernstein3_d8(lanes t, lanes B[4], lanes D[4])
 {
-    float F[16], G[16];
-    for (int k = 0; k < 16; ++k) { F[k] = X[k] - sx * W[k]; G[k] = Y[k] - sy * W[k]; }
-    float a = 0.5f, b = 0.5f, Bs[4], Ds[4], Bt[4], Dt[4];
-    float3 f, g;
-    for (int n = 0; n < REFINE_ITERATIONS; ++n) {
-        bernstein3_d(a, Bs, Ds); bernstein3_d(b, Bt, Dt);
-        f = value_and_partials(F, Bs, Ds, Bt, Dt);
-        g = value_and_partials(G, Bs, Ds, Bt, Dt);
-        float det = f.y * g.z - f.z * g.y;
-        if (!(fabs(det) > 0.0f)) break;
-        float da = (f.x * g.z - g.x * f.z) / det, db = (g.x * f.y - f.x * g.y) / det;
-        a = clamp(a - da, -1.0f, 2.0f);
-        b = clamp(b - db, -1.0f, 2.0f);
-        if (fabs(da) + fabs(db) < 1e-4f) break;  /* the next step would be below float32 rounding */
+    lanes s = 1.0f - t;
+    B[0] = s * s * s; B[1] = 3.0f * t * s * s; B[2] = 3.0f * t * t * s; B[3] = t * t * t;
+    D[0] = -3.0f * s * s; D[1] = 3.0f * s * (s - 2.0f * t); D[2] = 3.0f * t * (2.0f * s - t); D[3] = 3.0f * t * t;
+}
+
+/* The value and partials of sum_ij Bs_i Bt_j (c_ij - q w_ij), q one per lane. */
+inline void offset_partials8(const float c[16], const float w[16], lanes q, const lanes Bs[4],
+                             const lanes Ds[4], const lanes Bt[4], const lanes Dt[4],
+                             lanes* f, lanes* fs, lanes* ft)
+{
+    *f = *fs = *ft = 0.0f;
+    for (int i = 0; i < 4; ++i) {
+        lanes r0 = c[4 * i] - q * w[4 * i], r1 = c[4 * i + 1] - q * w[4 * i + 1];
+        lanes r2 = c[4 * i + 2] - q * w[4 * i + 2], r3 = c[4 * i + 3] - q * w[4 * i + 3];
+        lanes a = Bt[0] * r0 + Bt[1] * r1 + Bt[2] * r2 + Bt[3] * r3;
+        lanes b = Dt[0] * r0 + Dt[1] * r1 + Dt[2] * r2 + Dt[3] * r3;
+        *f += Bs[i] * a; *fs += Ds[i] * a; *ft += Bs[i] * b;
     }
-    bernstein3(a, Bs); bernstein3(b, Bt);
-    float w = 0.0f, fx = 0.0f, gx = 0.0f;
+}
+
+inline lane_mask refine8(const float X[16], const float Y[16], const float W[16], lanes sx, lanes sy,
+                         float near, lanes* s, lanes* t, lanes* depth, lanes* err)
+{
+    lanes a = 0.5f, b = 0.5f, Bs[4], Ds[4], Bt[4], Dt[4];
+    lane_mask live = (lane_mask)(-1);
+    for (int n = 0; n < REFINE_ITERATIONS && any(live); ++n) {
+        bernstein3_d8(a, Bs, Ds); bernstein3_d8(b, Bt, Dt);
+        lanes f, fs, ft, g, gs, gt;
+        offset_partials8(X, W, sx, Bs, Ds, Bt, Dt, &f, &fs, &ft);
+        offset_partials8(Y, W, sy, Bs, Ds, Bt, Dt, &g, &gs, &gt);
+        lanes det = fs * gt - ft * gs;
+        live &= isgreater(fabs(det), (lanes)0.0f);
+        det = select((lanes)1.0f, det, live);
+        lanes da = (f * gt - g * ft) / det, db = (g * fs - f * gs) / det;
+        a = select(a, clamp(a - da, -1.0f, 2.0f), live);
+        b = select(b, clamp(b - db, -1.0f, 2.0f), live);
+        live &= isgreaterequal(fabs(da) + fabs(db), (lanes)1e-4f);
+    }
+    bernstein3_d8(a, Bs, Ds); bernstein3_d8(b, Bt, Dt);
+    lanes w = 0.0f, fx = 0.0f, gx = 0.0f;
     for (int i = 0; i < 4; ++i)
         for (int j = 0; j < 4; ++j) {
-            float c = Bs[i] * Bt[j];
-            w += c * W[4 * i + j]; fx += c * F[4 * i + j]; gx += c * G[4 * i + j];
+            lanes c = Bs[i] * Bt[j];
+            w += c * W[4 * i + j];
+            fx += c * (X[4 * i + j] - sx * W[4 * i + j]);
+            gx += c * (Y[4 * i + j] - sy * W[4 * i + j]);
         }
     *s = a; *t = b; *depth = w;
     *err = sqrt(fx * fx + gx * gx) / w;
-    return w > near && *err <= REFINE_TOL && a >= -REFINE_MARGIN && a <= 1.0f + REFINE_MARGIN
-        && b >= -REFINE_MARGIN && b <= 1.0f + REFINE_MARGIN;
+    return isgreater(w, (lanes)near) & islessequal(*err, (lanes)REFINE_TOL)
+         & isgreaterequal(a, (lanes)-REFINE_MARGIN) & islessequal(a, (lanes)(1.0f + REFINE_MARGIN))
+         & isgreaterequal(b, (lanes)-REFINE_MARGIN) & islessequal(b, (lanes)(1.0f + REFINE_MARGIN));
 }
 
 /* Write a leaf's samples into the z-buffer and its slots; returns the samples written. */
@@ -267,38 +297,47 @@ inline uint write_leaf(const float X[16], const float Y[16], const float W[16], 
 {
     uint payload = item_hash(it.patch, it.u0, it.v0, it.levels);
     uint lu = LEVEL_U(it.levels), lv = LEVEL_V(it.levels);
+    int count = box.ni * box.nj;
     uint n = 0u;
-#if !REFINE
+#if REFINE
+    /* The samples in groups of 8, in row order. */
+    for (int k0 = 0; k0 < count; k0 += 8) {
+        int8 k = k0 + (int8)(0, 1, 2, 3, 4, 5, 6, 7);
+        lanes sx = convert_float8(box.i0 + k % box.ni) + 0.5f, sy = convert_float8(box.j0 + k / box.ni) + 0.5f;
+        lanes s, t, depth, err;
+        lane_mask hit = refine8(X, Y, W, sx, sy, near, &s, &t, &depth, &err);
+        float S[8], T[8], D[8], E[8], SX[8], SY[8];
+        int H[8];
+        vstore8(s, 0, S); vstore8(t, 0, T); vstore8(depth, 0, D); vstore8(err, 0, E);
+        vstore8(sx, 0, SX); vstore8(sy, 0, SY); vstore8(hit, 0, H);
+        for (int l = 0; l < 8 && k0 + l < count; ++l) {
+            if (!H[l] || (float)it.u0 + S[l] < 0.0f || (float)it.u0 + S[l] > ldexp(1.0f, (int)lu)
+                || (float)it.v0 + T[l] < 0.0f || (float)it.v0 + T[l] > ldexp(1.0f, (int)lv)) {
+                ++*rejected;
+                continue;
+            }
+            leaf_slot slot = {(uint)SY[l] * ws + (uint)SX[l], as_uint(D[l]), S[l], T[l]};
+            *max_err = fmax(*max_err, E[l]);
+            zbuffer_write(zbuf, slot.sample, slot.depth_bits, payload);
+            slots[n++] = slot;
+        }
+    }
+#else
     /* Every sample gets the leaf's parameter centre; one straddling the near plane a depth kept in
        front of it. */
     float wc = centre_value(W);
     uint depth_bits = as_uint(fmax(wc, nextafter(near, INFINITY)));
     float xc = centre_value(X) / wc, yc = centre_value(Y) / wc;
-#endif
     for (int b = 0; b < box.nj; ++b)
         for (int a = 0; a < box.ni; ++a) {
             uint i = (uint)(box.i0 + a), j = (uint)(box.j0 + b);
             float sx = (float)i + 0.5f, sy = (float)j + 0.5f;
-            leaf_slot slot;
-            slot.sample = j * ws + i;
-#if REFINE
-            float depth, err;
-            if (!refine_sample(X, Y, W, sx, sy, near, &slot.s, &slot.t, &depth, &err)
-                || (float)it.u0 + slot.s < 0.0f || (float)it.u0 + slot.s > ldexp(1.0f, (int)lu)
-                || (float)it.v0 + slot.t < 0.0f || (float)it.v0 + slot.t > ldexp(1.0f, (int)lv)) {
-                ++*rejected;
-                continue;
-            }
-            slot.depth_bits = as_uint(depth);
-#else
-            float err = wc > near ? hypot(xc - sx, yc - sy) : INFINITY;
-            slot.depth_bits = depth_bits;
-            slot.s = slot.t = 0.5f;
-#endif
-            *max_err = fmax(*max_err, err);
+            leaf_slot slot = {j * ws + i, depth_bits, 0.5f, 0.5f};
+            *max_err = fmax(*max_err, wc > near ? hypot(xc - sx, yc - sy) : INFINITY);
             zbuffer_write(zbuf, slot.sample, slot.depth_bits, payload);
             slots[n++] = slot;
         }
+#endif
     if (n < LEAF_SAMPLES)
         slots[n].sample = NO_SAMPLE;
     return n;
