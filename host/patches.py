@@ -89,7 +89,12 @@ def make_pieces(patches, view, samples_per_axis=1):
         xyw = clip_xyw(ctrl, view, samples_per_axis)
         X, Y, W = xyw[..., 0], xyw[..., 1], xyw[..., 2]
         front = W > near
-        xmin, xmax, ymin, ymax = front_bound(X, Y, W, near)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            x, y = X / W, Y / W
+        xmin, xmax, ymin, ymax = x.min(1), x.max(1), y.min(1), y.max(1)
+        cut = np.flatnonzero(front.any(1) & ~front.all(1))
+        if len(cut):
+            xmin[cut], xmax[cut], ymin[cut], ymax[cut] = front_bound(X[cut], Y[cut], W[cut], near)
         keep = front.any(1) & ~((xmax < 0) | (ymax < 0) | (xmin > ws) | (ymin > hs))
         culled += int((~keep).sum())
         wmin = np.where(front.all(1), W.min(1), near)

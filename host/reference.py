@@ -98,6 +98,9 @@ def net_folds(X, Y, W):
     return (d > 0).any(1) & (d < 0).any(1)
 
 
+EDGE_TOL = 1e-4  # bound_split.cl: a root this far (of the leaf) beyond its patch's edge is on it
+
+
 def refine_samples(X, Y, W, sx, sy, near, iterations=12, margin=0.5):
     """Newton on the leaf nets (X, Y, W: (N, 16)) for the (s, t) projecting onto samples (sx, sy)
     (bound_split.cl: refine_sample). Returns (hit, s, t, depth, residual in samples)."""
@@ -169,7 +172,8 @@ def subdivide(scene, width, height, max_level=30, max_eye_splits=48, leaf_size=N
         small = size <= leaf_size
         if refine:
             small &= (size <= 1) | ~net_folds(X, Y, W)
-        leaf = todo & (small | ((leaf_size >= 1) & (ni == 1) & (nj == 1)))
+        one = (ni == 1) & (nj == 1) & (xmin > -0.5) & (xmax < width + 0.5) & (ymin > -0.5) & (ymax < height + 0.5)
+        leaf = todo & (small | ((leaf_size >= 1) & one))
         cls[leaf] = 0
         todo &= ~leaf
         eye_cases = todo & straddle
@@ -212,7 +216,12 @@ def subdivide(scene, width, height, max_level=30, max_eye_splits=48, leaf_size=N
             kk = k[rep]
             if refine:
                 hit, s_, t_, depth, _ = refine_samples(X[kk], Y[kk], W[kk], col + 0.5, row + 0.5, near)
-                hit &= (u0[kk] + s_ >= 0) & (u0[kk] + s_ <= 2.0**lu[kk]) & (v0[kk] + t_ >= 0) & (v0[kk] + t_ <= 2.0**lv[kk])
+                first_u, last_u = u0[kk] == 0, u0[kk] == 2**lu[kk] - 1
+                first_v, last_v = v0[kk] == 0, v0[kk] == 2**lv[kk] - 1
+                hit &= ~((first_u & (s_ < -EDGE_TOL)) | (last_u & (s_ > 1 + EDGE_TOL))
+                         | (first_v & (t_ < -EDGE_TOL)) | (last_v & (t_ > 1 + EDGE_TOL)))
+                s_ = np.where(first_u, np.maximum(s_, 0), np.where(last_u, np.minimum(s_, 1), s_))
+                t_ = np.where(first_v, np.maximum(t_, 0), np.where(last_v, np.minimum(t_, 1), t_))
                 rejected += int((~hit).sum())
                 kk, col, row, s_, t_, depth = kk[hit], col[hit], row[hit], s_[hit], t_[hit], depth[hit]
             else:

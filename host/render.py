@@ -135,6 +135,9 @@ def render(scene, options=None):
     atomic64 = _zbuffer_mode(dev, options)
     t0 = time.perf_counter()
     view = make_view(scene.camera, width, height)
+    if not view.focal_px < float(np.finfo(np.float32).max) / max(width, height):
+        raise RenderError(f"camera.fov_y {scene.camera.fov_y:g}: the focal length, {view.focal_px:g} pixels, "
+                          f"is beyond float32 range")
     pieces = make_pieces(scene.patches, view)
     host_ms = 1e3 * (time.perf_counter() - t0)
     t_build = time.perf_counter()

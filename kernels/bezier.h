@@ -178,15 +178,29 @@ inline void second_derivatives(const float3 c[16], float u, float v, patch_jet* 
    expansion, stepping from (u, v) towards the parameter centre. */
 inline float3 surface_normal(patch_jet j, float u, float v, const float3 c[16])
 {
+    /* Scaled by a power of two first, so that products neither overflow nor underflow at any scene
+       scale (the direction is unchanged). */
+    float m = fmax(fmax(fabs(j.pu.x), fmax(fabs(j.pu.y), fabs(j.pu.z))),
+                   fmax(fabs(j.pv.x), fmax(fabs(j.pv.y), fabs(j.pv.z))));
+    float k = m > 0.0f ? ldexp(1.0f, -ilogb(m)) : 1.0f;
+    j.pu *= k; j.pv *= k;
     float3 n = cross(j.pu, j.pv);
     float scale = dot(j.pu, j.pu) * dot(j.pv, j.pv);
     if (!(dot(n, n) > 1e-12f * scale) || scale == 0.0f) {
         second_derivatives(c, u, v, &j);
+        float m2 = fmax(fmax(fmax(fabs(j.puu.x), fabs(j.puu.y)), fmax(fabs(j.puu.z), fabs(j.puv.x))),
+                        fmax(fmax(fabs(j.puv.y), fabs(j.puv.z)), fmax(fabs(j.pvv.x), fmax(fabs(j.pvv.y), fabs(j.pvv.z)))));
+        float k2 = m2 > 0.0f ? ldexp(1.0f, -ilogb(m2)) : 1.0f;
+        j.puu *= k2; j.puv *= k2; j.pvv *= k2;
         float su = u < 0.5f ? 1.0f : -1.0f, sv = v < 0.5f ? 1.0f : -1.0f;
         n = su * (cross(j.puu, j.pv) + cross(j.pu, j.puv)) + sv * (cross(j.puv, j.pv) + cross(j.pu, j.pvv));
     }
-    if (!(dot(n, n) > 0.0f))  /* a point-like patch: the normal of its corner diagonals, else +z */
-        n = cross(c[15] - c[0], c[12] - c[3]);
+    if (!(dot(n, n) > 0.0f)) {  /* a point-like patch: the normal of its corner diagonals, else +z */
+        float3 d1 = c[15] - c[0], d2 = c[12] - c[3];
+        float md = fmax(fmax(fabs(d1.x), fmax(fabs(d1.y), fabs(d1.z))), fmax(fabs(d2.x), fmax(fabs(d2.y), fabs(d2.z))));
+        float kd = md > 0.0f ? ldexp(1.0f, -ilogb(md)) : 1.0f;
+        n = cross(kd * d1, kd * d2);
+    }
     if (!(dot(n, n) > 0.0f))
         n = (float3)(0.0f, 0.0f, 1.0f);
     return normalize(n);

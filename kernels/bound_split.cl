@@ -124,18 +124,28 @@ inline int bound_stalled(__global const clip_patch* patch, work_item it, uint lu
     return !(size <= 0.9f * up);
 }
 
+/* A power of two that brings a net's largest magnitude near 1: products of its coordinates then
+   neither overflow nor underflow in float32 at any scene scale, and nothing rounds differently. */
+inline float net_scale(const float X[16], const float Y[16], const float W[16])
+{
+    float m = 0.0f;
+    for (int k = 0; k < 16; ++k) m = fmax(m, fmax(fabs(X[k]), fmax(fabs(Y[k]), fabs(W[k]))));
+    return m > 0.0f ? ldexp(1.0f, -ilogb(m)) : 1.0f;
+}
+
 /* Whether the projected control net turns over: its triangles (two per cell of the net) have both
    orientations on screen, the sign of det[p, q - p, r - p] in raster-homogeneous (X, Y, W) where
    W > 0. A subpatch with a silhouette (a fold of its image) always does; where none does the image
    is one sheet, so Newton from the centre finds the only surface point behind each sample. */
 inline int net_folds(const float X[16], const float Y[16], const float W[16])
 {
+    float k2 = net_scale(X, Y, W);
     int pos = 0, neg = 0;
     for (int i = 0; i < 3; ++i)
         for (int j = 0; j < 3; ++j) {
             int k = 4 * i + j;
-            float3 p = (float3)(X[k], Y[k], W[k]), q = (float3)(X[k + 4], Y[k + 4], W[k + 4]);
-            float3 r = (float3)(X[k + 1], Y[k + 1], W[k + 1]), o = (float3)(X[k + 5], Y[k + 5], W[k + 5]);
+            float3 p = k2 * (float3)(X[k], Y[k], W[k]), q = k2 * (float3)(X[k + 4], Y[k + 4], W[k + 4]);
+            float3 r = k2 * (float3)(X[k + 1], Y[k + 1], W[k + 1]), o = k2 * (float3)(X[k + 5], Y[k + 5], W[k + 5]);
             float d1 = dot(p, cross(q - p, r - p)), d2 = dot(o, cross(r - o, q - o));
             pos |= d1 > 0.0f || d2 > 0.0f;
             neg |= d1 < 0.0f || d2 < 0.0f;
@@ -200,7 +210,9 @@ inline int classify(__global const clip_patch* patch, work_item it, uint ws, uin
         return CLS_LEAF;
 #endif
 #if LEAF_CATMULL
-    if (ni == 1 && nj == 1)
+    /* One sample of the whole (unclipped) grid: a box reaching past the frame's edge by half a
+       sample or more holds grid points outside it too. */
+    if (ni == 1 && nj == 1 && xmin > -0.5f && xmax < (float)ws + 0.5f && ymin > -0.5f && ymax < (float)hs + 0.5f)
         return CLS_LEAF;
 #endif
     if (straddles) {
@@ -222,6 +234,7 @@ inline int classify(__global const clip_patch* patch, work_item it, uint ws, uin
 }
 
 #define REFINE_ITERATIONS 12
+#define EDGE_TOL 1e-4f       /* of the leaf: a root this far beyond the patch's edge is still on it */
 #define REFINE_MARGIN 0.5f   /* a root this far outside the leaf's rectangle still counts (its
                                 neighbour, whose bound also holds the sample, finds it too) */
 
@@ -284,7 +297,7 @@ inline lane_mask refine8(const float X[16], const float Y[16], const float W[16]
             gx += c * (Y[4 * i + j] - sy * W[4 * i + j]);
         }
     *s = a; *t = b; *depth = w;
-    *err = sqrt(fx * fx + gx * gx) / w;
+    *err = hypot(fx, gx) / w;
     return isgreater(w, (lanes)near) & islessequal(*err, (lanes)REFINE_TOL)
          & isgreaterequal(a, (lanes)-REFINE_MARGIN) & islessequal(a, (lanes)(1.0f + REFINE_MARGIN))
          & isgreaterequal(b, (lanes)-REFINE_MARGIN) & islessequal(b, (lanes)(1.0f + REFINE_MARGIN));
@@ -300,22 +313,34 @@ inline uint write_leaf(const float X[16], const float Y[16], const float W[16], 
     int count = box.ni * box.nj;
     uint n = 0u;
 #if REFINE
+    /* Newton on the net scaled by a power of two (the same roots; no overflow at any scale). */
+    float k2 = net_scale(X, Y, W), Xs[16], Ys[16], Ws[16];
+    for (int k = 0; k < 16; ++k) { Xs[k] = k2 * X[k]; Ys[k] = k2 * Y[k]; Ws[k] = k2 * W[k]; }
     /* The samples in groups of 8, in row order. */
     for (int k0 = 0; k0 < count; k0 += 8) {
         int8 k = k0 + (int8)(0, 1, 2, 3, 4, 5, 6, 7);
         lanes sx = convert_float8(box.i0 + k % box.ni) + 0.5f, sy = convert_float8(box.j0 + k / box.ni) + 0.5f;
         lanes s, t, depth, err;
-        lane_mask hit = refine8(X, Y, W, sx, sy, near, &s, &t, &depth, &err);
+        lane_mask hit = refine8(Xs, Ys, Ws, sx, sy, k2 * near, &s, &t, &depth, &err);
+        depth /= k2;
         float S[8], T[8], D[8], E[8], SX[8], SY[8];
         int H[8];
         vstore8(s, 0, S); vstore8(t, 0, T); vstore8(depth, 0, D); vstore8(err, 0, E);
         vstore8(sx, 0, SX); vstore8(sy, 0, SY); vstore8(hit, 0, H);
         for (int l = 0; l < 8 && k0 + l < count; ++l) {
-            if (!H[l] || (float)it.u0 + S[l] < 0.0f || (float)it.u0 + S[l] > ldexp(1.0f, (int)lu)
-                || (float)it.v0 + T[l] < 0.0f || (float)it.v0 + T[l] > ldexp(1.0f, (int)lv)) {
+            /* A root beyond the patch's own edge belongs to its neighbour; one on the edge (to
+               1e-4 of the leaf) is kept, clamped onto it. */
+            int first_u = it.u0 == 0u, last_u = it.u0 == (1u << lu) - 1u;
+            int first_v = it.v0 == 0u, last_v = it.v0 == (1u << lv) - 1u;
+            if (!H[l] || (first_u && S[l] < -EDGE_TOL) || (last_u && S[l] > 1.0f + EDGE_TOL)
+                || (first_v && T[l] < -EDGE_TOL) || (last_v && T[l] > 1.0f + EDGE_TOL)) {
                 ++*rejected;
                 continue;
             }
+            if (first_u) S[l] = fmax(S[l], 0.0f);
+            if (last_u) S[l] = fmin(S[l], 1.0f);
+            if (first_v) T[l] = fmax(T[l], 0.0f);
+            if (last_v) T[l] = fmin(T[l], 1.0f);
             leaf_slot slot = {(uint)SY[l] * ws + (uint)SX[l], as_uint(D[l]), S[l], T[l]};
             *max_err = fmax(*max_err, E[l]);
             zbuffer_write(zbuf, slot.sample, slot.depth_bits, payload);
