@@ -49,7 +49,7 @@ inline float3 phong(float3 n, float3 V, float3 L, float3 radiance, __global cons
 #if HAS_SPECULAR
     float3 R = 2.0f * nl * n - L;
     float rv = dot(R, V);
-    if (rv > 0.0f) c += (m->ks * pow(rv, m->exponent)) * spec_color;
+    if (rv > 0.0f) c += (m->ks * powr(rv, m->exponent)) * spec_color;
 #endif
     return c * radiance;
 }
