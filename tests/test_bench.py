@@ -49,8 +49,13 @@ def test_bench_json_has_every_field_and_a_missing_peer_is_reported(tmp_path):
 
 
 def test_tools_bench_prints_markdown_reference_and_a_peer_that_cannot_start(tmp_path):
+    from patchcl.bench import PEER_SCRIPT
+    script = tmp_path / "peers" / PEER_SCRIPT          # a peer folder whatever ../shared holds
+    script.parent.mkdir(parents=True)
+    script.write_text("raise SystemExit(1)\n")
     p = run(sys.executable, str(ROOT / "tools" / "bench.py"), "--sizes", "32", "--runs", "1", "--warmup", "0",
-            "--no-latency", "--reference-size", "16", "--peers", "--peer-python", str(tmp_path / "no-python"))
+            "--no-latency", "--reference-size", "16", "--peers", "--peer-dir", str(tmp_path / "peers"),
+            "--peer-python", str(tmp_path / "no-python"))
     assert p.returncode == 0, p.stderr
     out = p.stdout
     head = out.split("\n## ")[0]                                    # device and command at the top
