@@ -8,6 +8,8 @@ import warnings
 
 from .options import RenderOptions
 
+VERIFY_MAX_SAMPLES = 4096 * 4096  # the truth holds a few float64 arrays per sample
+
 
 def _add_option_flags(parser):
     defaults = RenderOptions()
@@ -94,6 +96,9 @@ def _render(args):
     if args.verify:
         from . import truth
         w, h = options.width or scene.width, options.height or scene.height
+        if w * h > VERIFY_MAX_SAMPLES:
+            raise ValueError(f"--verify: the float64 truth casts at most {VERIFY_MAX_SAMPLES} samples "
+                             f"(4096x4096); {w}x{h} is {w * h}: verify at a smaller --width/--height")
         estimate = truth.estimate_seconds(scene, w, h)
         if not estimate <= args.verify_max_seconds:
             raise ValueError(f"--verify: the float64 truth at {w}x{h} would take about {estimate:.0f} s here, "

@@ -25,7 +25,7 @@ PROGRAM_DEFINES = {
     "bound_split": ("MAX_LEVEL", "MAX_EYE_SPLITS", "STALL_LEVEL", "LEAF_SIZE", "LEAF_CATMULL", "LEAF_SAMPLES", "REFINE",
                     "REFINE_TOL", "SUBDIVISION", "ZBUF_ATOMIC64"),
     "sample": ("LEAF_SAMPLES", "ZBUF_ATOMIC64"),
-    "shade": ("ZBUF_ATOMIC64", "N_DISTANT", "N_POINT", "HAS_SPECULAR", "TWO_SIDED", "AOV_NORMAL", "AOV_UV", "PIECES"),
+    "shade": ("ZBUF_ATOMIC64", "N_DISTANT", "N_POINT", "HAS_SPECULAR", "TWO_SIDED", "AOV_NORMAL", "AOV_UV"),
 }
 
 
@@ -181,11 +181,10 @@ def check_layout(ctx, queue):
                           f"host/records.py {want} on {describe(ctx.devices[0])}")
 
 
-def kernel_defines(scene, options, atomic64, pieces=False):
+def kernel_defines(scene, options, atomic64):
     """The one dict of -D defines that specialises the kernels to a scene and its options.
     With options.specialise off every feature is compiled in: light counts become kernel arguments
-    (N_DISTANT = N_POINT = -1), specular and both AOVs on (their buffers are then written too).
-    pieces: the host split patches into pieces (patches.make_pieces)."""
+    (N_DISTANT = N_POINT = -1), specular and both AOVs on (their buffers are then written too)."""
     kinds = [light.kind for light in scene.lights]
     n_lit = kinds.count("distant") + kinds.count("point")
     used = set(int(m) for m in np.unique(scene.patch_material)) if len(scene.patch_material) else set()
@@ -195,7 +194,7 @@ def kernel_defines(scene, options, atomic64, pieces=False):
         "MAX_EYE_SPLITS": options.max_eye_splits,
         "STALL_LEVEL": STALL_LEVEL,
         "LEAF_SIZE": float(options.leaf_size),
-        "LEAF_CATMULL": options.leaf_size >= 1.0,
+        "LEAF_CATMULL": bool(np.float32(options.leaf_size) >= 1.0),
         "LEAF_SAMPLES": leaf_samples(options.leaf_size),
         "REFINE": bool(options.refine),
         "REFINE_TOL": REFINE_TOL,
@@ -207,16 +206,16 @@ def kernel_defines(scene, options, atomic64, pieces=False):
         "TWO_SIDED": bool(options.two_sided),
         "AOV_NORMAL": every or "normal" in options.aovs,
         "AOV_UV": every or "uv" in options.aovs,
-        "PIECES": every or bool(pieces),
     }
 
 
 def error_bound(options):
     """The largest screen distance, in samples, between a written sample and the projection of the
-    surface point recorded for it that the settings guarantee (for leaves wholly in front of the
-    near plane). With refine: Newton's acceptance tolerance. Without: the diagonal of the largest
-    leaf bound, since both the sample and the leaf's centre lie in that box; a bound holding one
-    sample (Catmull's test, leaf_size >= 1) is less than 2 samples wide."""
+    surface point recorded for it that the settings allow (for leaves wholly in front of the near
+    plane). With refine: Newton's acceptance tolerance on the float32 residual (the float64 distance
+    can exceed it by float32 rounding). Without: the diagonal of the largest leaf bound, since both
+    the sample and the leaf's centre lie in that box; a bound holding one sample (Catmull's test,
+    leaf_size >= 1) is less than 2 samples wide."""
     if options.refine:
         return REFINE_TOL
     t = float(options.leaf_size)
@@ -225,5 +224,5 @@ def error_bound(options):
 
 def leaf_samples(leaf_size):
     """Most samples one leaf writes: a bound at most t wide holds floor(t) + 1 sample columns,
-    and Catmull's one-sample leaves (t >= 1) hold one."""
-    return (int(leaf_size) + 1) ** 2
+    and Catmull's one-sample leaves (t >= 1) hold one. t as the kernels see it, in float32."""
+    return (int(np.float32(leaf_size)) + 1) ** 2

@@ -92,18 +92,23 @@ def net_folds(X, Y, W):
     (bound_split.cl: net_folds)."""
     P = np.stack([X, Y, W], -1).reshape(-1, 4, 4, 3)
     p, q, r, o = P[:, :3, :3], P[:, 1:, :3], P[:, :3, 1:], P[:, 1:, 1:]
-    d1 = (p * np.cross(q - p, r - p)).sum(-1).reshape(len(P), -1)
-    d2 = (o * np.cross(r - o, q - o)).sum(-1).reshape(len(P), -1)
-    d = np.concatenate([d1, d2], 1)
-    return (d > 0).any(1) & (d < 0).any(1)
+    n = lambda a: np.linalg.norm(a, axis=-1)
+    d1 = (p * np.cross(q - p, r - p)).sum(-1)
+    d2 = (o * np.cross(r - o, q - o)).sum(-1)
+    e1 = FOLD_FLAT * n(p) * n(q - p) * n(r - p)
+    e2 = FOLD_FLAT * n(o) * n(r - o) * n(q - o)
+    d = np.concatenate([d1.reshape(len(P), -1), d2.reshape(len(P), -1)], 1)
+    e = np.concatenate([e1.reshape(len(P), -1), e2.reshape(len(P), -1)], 1)
+    return (d > e).any(1) & (d < -e).any(1)
 
 
+FOLD_FLAT = 1e-5  # bound_split.cl: a net triangle flat to rounding has no side
 EDGE_TOL = 1e-4  # bound_split.cl: a root this far (of the leaf) beyond its patch's edge is on it
 
 
 def refine_samples(X, Y, W, sx, sy, near, iterations=12, margin=0.5):
     """Newton on the leaf nets (X, Y, W: (N, 16)) for the (s, t) projecting onto samples (sx, sy)
-    (bound_split.cl: refine_sample). Returns (hit, s, t, depth, residual in samples)."""
+    (bound_split.cl: refine8). Returns (hit, s, t, depth, residual in samples)."""
     F, G = X - sx[:, None] * W, Y - sy[:, None] * W
     a, b = np.full(len(X), 0.5), np.full(len(X), 0.5)
     live = np.ones(len(X), dtype=bool)
@@ -128,7 +133,7 @@ def subdivide(scene, width, height, max_level=30, max_eye_splits=48, leaf_size=N
     """Catmull subdivision of the scene into a z-buffer (kernels/bound_split.cl + sample.cl);
     leaf_size and refine default to RenderOptions' defaults."""
     from .options import RenderOptions
-    leaf_size = RenderOptions.leaf_size if leaf_size is None else leaf_size
+    leaf_size = float(np.float32(RenderOptions.leaf_size if leaf_size is None else leaf_size))  # as the kernels see it
     refine = RenderOptions.refine if refine is None else refine
     view = make_view(scene.camera, width, height)
     pieces = make_pieces(scene.patches, view)
@@ -173,6 +178,8 @@ def subdivide(scene, width, height, max_level=30, max_eye_splits=48, leaf_size=N
         if refine:
             small &= (size <= 1) | ~net_folds(X, Y, W)
         one = (ni == 1) & (nj == 1) & (xmin > -0.5) & (xmax < width + 0.5) & (ymin > -0.5) & (ymax < height + 0.5)
+        if refine:
+            one &= (size <= 1) | ~net_folds(X, Y, W)
         leaf = todo & (small | ((leaf_size >= 1) & one))
         cls[leaf] = 0
         todo &= ~leaf
@@ -220,8 +227,10 @@ def subdivide(scene, width, height, max_level=30, max_eye_splits=48, leaf_size=N
                 first_v, last_v = v0[kk] == 0, v0[kk] == 2**lv[kk] - 1
                 hit &= ~((first_u & (s_ < -EDGE_TOL)) | (last_u & (s_ > 1 + EDGE_TOL))
                          | (first_v & (t_ < -EDGE_TOL)) | (last_v & (t_ > 1 + EDGE_TOL)))
-                s_ = np.where(first_u, np.maximum(s_, 0), np.where(last_u, np.minimum(s_, 1), s_))
-                t_ = np.where(first_v, np.maximum(t_, 0), np.where(last_v, np.minimum(t_, 1), t_))
+                s_ = np.where(first_u, np.maximum(s_, 0), s_)
+                s_ = np.where(last_u, np.minimum(s_, 1), s_)
+                t_ = np.where(first_v, np.maximum(t_, 0), t_)
+                t_ = np.where(last_v, np.minimum(t_, 1), t_)
                 rejected += int((~hit).sum())
                 kk, col, row, s_, t_, depth = kk[hit], col[hit], row[hit], s_[hit], t_[hit], depth[hit]
             else:

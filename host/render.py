@@ -74,7 +74,7 @@ class RenderStats:
                   + (f", {self.samples_rejected} rejected by refinement" if self.samples_rejected else "")
                   + f", {self.covered_pixels} pixels covered",
                   f"error        written sample to its surface point: at most {self.error_bound_px:.3g} px "
-                  f"guaranteed by the settings, {self.max_error_px:.3g} px measured",
+                  f"by the settings, {self.max_error_px:.3g} px measured",
                   f"splits       {c['splits']} screen, {c['eye_splits']} at the near plane",
                   f"culled       {c['offscreen']} off screen, {c['behind_eye']} behind the eye, "
                   f"{c['empty']} holding no sample",
@@ -93,7 +93,7 @@ class RenderResult:
     z: np.ndarray                # (H, W) depth along the view axis, +inf where empty
     normal: np.ndarray | None    # (H, W, 3) world normal dP/du x dP/dv normalised (aov 'normal')
     patch: np.ndarray | None     # (H, W) int32 patch index, -1 where empty (aov 'uv')
-    uv: np.ndarray | None        # (H, W, 2) the hit's (u, v) (aov 'uv')
+    uv: np.ndarray | None        # (H, W, 2) float64 the hit's (u, v) on its patch (aov 'uv')
     stats: RenderStats
     view: object                 # camera.View: the matrices used
     aovs: tuple = ()
@@ -127,7 +127,7 @@ def render(scene, options=None):
         raise RenderError(f"camera.near {scene.camera.near:g} is beyond float32 range")
     dev = devmod.select_device(options.device)
     n = width * height
-    frame_bytes = n * (8 + HIT_RECORD.itemsize + 16 + 4 + 12 * (len(options.aovs)))
+    frame_bytes = n * (8 + HIT_RECORD.itemsize + 16 + 4 + 12 * (len(options.aovs) if options.specialise else 2))
     limit = min(dev.global_mem_size * MAX_FRAME_BYTES_FRACTION, dev.max_mem_alloc_size * 4)
     if frame_bytes > limit or n * HIT_RECORD.itemsize > dev.max_mem_alloc_size or n >= 2**32:
         raise RenderError(f"a {width}x{height} image needs {frame_bytes / 2**30:.2f} GiB of frame buffers; "
@@ -142,7 +142,7 @@ def render(scene, options=None):
     host_ms = 1e3 * (time.perf_counter() - t0)
     t_build = time.perf_counter()
     ctx, queue = devmod.context_for(dev)
-    defines = devmod.kernel_defines(scene, options, atomic64, pieces=not pieces.identity)
+    defines = devmod.kernel_defines(scene, options, atomic64)
     programs = {name: devmod.get_kernels(ctx, name, defines) for name in ("bound_split", "sample", "shade")}
     programs["atomic64"] = atomic64
     limit = devmod.kernel_work_group_limit(programs["bound_split"].bound_split, dev)
@@ -192,9 +192,15 @@ def render(scene, options=None):
                       f"{options.max_eye_splits})", RenderWarning)
     patch = uv = None
     if "patch_uv" in images:
+        # (piece, u, v on the piece) -> (patch, u, v on the patch), in float64.
         puv = images["patch_uv"]
-        patch = puv[..., 0].astype(np.int32)
-        uv = np.ascontiguousarray(puv[..., 1:])
+        piece = puv[..., 0].astype(np.int64)
+        hit = piece >= 0
+        patch = np.where(hit, pieces.patch[np.maximum(piece, 0)] if len(pieces.patch) else -1, -1).astype(np.int32)
+        uv = np.zeros(puv.shape[:2] + (2,))
+        if hit.any():
+            rect = pieces.rect[piece[hit]]
+            uv[hit] = rect[:, :2] + rect[:, 2:] * puv[hit][:, 1:].astype(np.float64)
     return RenderResult(color=np.ascontiguousarray(rgba[..., :3]), alpha=np.ascontiguousarray(rgba[..., 3]),
                         z=images["depth"], normal=images.get("normal"), patch=patch, uv=uv, stats=stats,
                         view=view, aovs=options.aovs, scene_path=scene.path)

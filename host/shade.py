@@ -48,8 +48,6 @@ def shade(queue, program, defines, zbuf_g, zrec_g, world_np, pieces, scene, view
 
     world_g = upload(world_np)
     material_g = upload(scene.patch_material[pieces.patch].astype(np.uint32))
-    piece_patch_g = upload(pieces.patch.astype(np.uint32))
-    piece_rect_g = upload(pieces.rect.astype(np.float32))
     materials_g = upload(material_records(scene.materials))
     ambient, lights = light_records(scene.lights, view.eye)
     lights_g = upload(lights)
@@ -67,8 +65,7 @@ def shade(queue, program, defines, zbuf_g, zrec_g, world_np, pieces, scene, view
     lx = min(16, kmax)
     ly = max(1, min(4, kmax // lx))
     events.append(("shade", program.shade(
-        queue, (-(-w // lx) * lx, -(-h // ly) * ly), (lx, ly), zbuf_g, zrec_g, world_g, material_g,
-        piece_patch_g, piece_rect_g, materials_g, lights_g,
+        queue, (-(-w // lx) * lx, -(-h // ly) * ly), (lx, ly), zbuf_g, zrec_g, world_g, material_g, materials_g, lights_g,
         np.int32(sum(l.kind == "distant" for l in scene.lights)),
         np.int32(sum(l.kind == "point" for l in scene.lights)), ambient, background, np.uint32(w), np.uint32(h), *buffers.values())))
     result = {}

@@ -9,6 +9,7 @@ over chunks). Each level in flight keeps at most K unprocessed items, and there 
 whatever the image size, and no work is ever dropped. One counter (the pool top) is read per chunk.
 """
 from dataclasses import dataclass, field
+import math
 import sys
 import time
 
@@ -71,14 +72,20 @@ def subdivide(queue, programs, clip_g, n_patches, ws, hs, near, zbuf_g, zrec_g, 
     stats = SubdivisionStats(bytes_budget=int(options.budget_mib * 2**20))
     slots_per_item = leaf_samples(options.leaf_size)
     # The pool within a share of the device's memory too, next to the frame buffers.
-    stats.bytes_budget = min(stats.bytes_budget, int(POOL_MEMORY_FRACTION * ctx.devices[0].global_mem_size))
+    memory_cap = int(POOL_MEMORY_FRACTION * ctx.devices[0].global_mem_size)
+    capped = memory_cap < stats.bytes_budget
+    stats.bytes_budget = min(stats.bytes_budget, memory_cap)
     capacity, max_chunk = schedule(stats.bytes_budget, ctx.devices[0].max_mem_alloc_size, n_patches,
                                    options.max_level, slots_per_item)
     if capacity < MIN_BUDGET_ITEMS + n_patches or max_chunk < 1:
         depth = 2 * options.max_level + 4
         need = (MIN_BUDGET_ITEMS + n_patches) * (WORK_ITEM.itemsize + slots_per_item * LEAF_SLOT.itemsize / depth)
-        raise BudgetError(f"budget_mib {options.budget_mib:g} is too small for {n_patches} patches: "
-                          f"use at least {need / 2**20:.3f}")
+        need_mib = math.ceil(need / 2**20 * 1000 + 1) / 1000
+        if capped:
+            raise BudgetError(f"{n_patches} pieces need a worklist of at least {need_mib:.3f} MiB, more than "
+                              f"{POOL_MEMORY_FRACTION:g} of the device's memory allows")
+        raise BudgetError(f"budget_mib {options.budget_mib:g} is too small for {n_patches} pieces: "
+                          f"use at least {need_mib:.3f}")
     # Subdivision that examines more subpatches than this has lost its way (bounds that float32
     # cannot shrink); it stops with RenderError rather than running on. Each layer of surface over
     # the frame costs about 2.5 subpatches per sample.

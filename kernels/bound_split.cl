@@ -137,6 +137,8 @@ inline float net_scale(const float X[16], const float Y[16], const float W[16])
    orientations on screen, the sign of det[p, q - p, r - p] in raster-homogeneous (X, Y, W) where
    W > 0. A subpatch with a silhouette (a fold of its image) always does; where none does the image
    is one sheet, so Newton from the centre finds the only surface point behind each sample. */
+#define FOLD_FLAT 1e-5f  /* |det| below this fraction of the product of the edge lengths: flat */
+
 inline int net_folds(const float X[16], const float Y[16], const float W[16])
 {
     float k2 = net_scale(X, Y, W);
@@ -146,9 +148,13 @@ inline int net_folds(const float X[16], const float Y[16], const float W[16])
             int k = 4 * i + j;
             float3 p = k2 * (float3)(X[k], Y[k], W[k]), q = k2 * (float3)(X[k + 4], Y[k + 4], W[k + 4]);
             float3 r = k2 * (float3)(X[k + 1], Y[k + 1], W[k + 1]), o = k2 * (float3)(X[k + 5], Y[k + 5], W[k + 5]);
-            float d1 = dot(p, cross(q - p, r - p)), d2 = dot(o, cross(r - o, q - o));
-            pos |= d1 > 0.0f || d2 > 0.0f;
-            neg |= d1 < 0.0f || d2 < 0.0f;
+            float3 a1 = q - p, b1 = r - p, a2 = r - o, b2 = q - o;
+            float d1 = dot(p, cross(a1, b1)), d2 = dot(o, cross(a2, b2));
+            /* Triangles flat to rounding (a degenerate net, a patch seen edge-on) have no side. */
+            float e1 = FOLD_FLAT * length(p) * length(a1) * length(b1);
+            float e2 = FOLD_FLAT * length(o) * length(a2) * length(b2);
+            pos |= d1 > e1 || d2 > e2;
+            neg |= d1 < -e1 || d2 < -e2;
         }
     return pos && neg;
 }
@@ -201,7 +207,8 @@ inline int classify(__global const clip_patch* patch, work_item it, uint ws, uin
     if (ni == 0 || nj == 0)
         return CLS_EMPTY;
     float size = fmax(xmax - xmin, ymax - ymin);
-    /* With refinement a bound wider than one sample must also hold one sheet of surface. */
+    /* With refinement a bound wider than one sample must also hold one sheet of surface, Catmull's
+       one-sample leaves included. */
 #if REFINE
     if (size <= LEAF_SIZE && (size <= 1.0f || !net_folds(X, Y, W)))
         return CLS_LEAF;
@@ -212,7 +219,11 @@ inline int classify(__global const clip_patch* patch, work_item it, uint ws, uin
 #if LEAF_CATMULL
     /* One sample of the whole (unclipped) grid: a box reaching past the frame's edge by half a
        sample or more holds grid points outside it too. */
-    if (ni == 1 && nj == 1 && xmin > -0.5f && xmax < (float)ws + 0.5f && ymin > -0.5f && ymax < (float)hs + 0.5f)
+    if (ni == 1 && nj == 1 && xmin > -0.5f && xmax < (float)ws + 0.5f && ymin > -0.5f && ymax < (float)hs + 0.5f
+#if REFINE
+        && (size <= 1.0f || !net_folds(X, Y, W))
+#endif
+        )
         return CLS_LEAF;
 #endif
     if (straddles) {
@@ -310,7 +321,7 @@ inline uint write_leaf(const float X[16], const float Y[16], const float W[16], 
 {
     uint payload = item_hash(it.patch, it.u0, it.v0, it.levels);
     uint lu = LEVEL_U(it.levels), lv = LEVEL_V(it.levels);
-    int count = box.ni * box.nj;
+    int count = min(box.ni * box.nj, (int)LEAF_SAMPLES);  /* the host sizes LEAF_SAMPLES to hold every leaf */
     uint n = 0u;
 #if REFINE
     /* Newton on the net scaled by a power of two (the same roots; no overflow at any scale). */
@@ -353,15 +364,15 @@ inline uint write_leaf(const float X[16], const float Y[16], const float W[16], 
     float wc = centre_value(W);
     uint depth_bits = as_uint(fmax(wc, nextafter(near, INFINITY)));
     float xc = centre_value(X) / wc, yc = centre_value(Y) / wc;
-    for (int b = 0; b < box.nj; ++b)
-        for (int a = 0; a < box.ni; ++a) {
-            uint i = (uint)(box.i0 + a), j = (uint)(box.j0 + b);
-            float sx = (float)i + 0.5f, sy = (float)j + 0.5f;
-            leaf_slot slot = {j * ws + i, depth_bits, 0.5f, 0.5f};
-            *max_err = fmax(*max_err, wc > near ? hypot(xc - sx, yc - sy) : INFINITY);
-            zbuffer_write(zbuf, slot.sample, slot.depth_bits, payload);
-            slots[n++] = slot;
-        }
+    for (int k = 0; k < count; ++k) {
+        int a = k % box.ni, b = k / box.ni;
+        uint i = (uint)(box.i0 + a), j = (uint)(box.j0 + b);
+        float sx = (float)i + 0.5f, sy = (float)j + 0.5f;
+        leaf_slot slot = {j * ws + i, depth_bits, 0.5f, 0.5f};
+        *max_err = fmax(*max_err, wc > near ? hypot(xc - sx, yc - sy) : INFINITY);
+        zbuffer_write(zbuf, slot.sample, slot.depth_bits, payload);
+        slots[n++] = slot;
+    }
 #endif
     if (n < LEAF_SAMPLES)
         slots[n].sample = NO_SAMPLE;

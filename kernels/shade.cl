@@ -11,9 +11,8 @@
      HAS_SPECULAR  0|1   any material with ks > 0 lit by a distant or point light
      TWO_SIDED     0|1   turn the normal towards the viewer before lighting
      AOV_NORMAL    0|1   write the unflipped world normal
-     AOV_UV        0|1   write the patch index and (u, v)
-     PIECES        0|1   the host split patches into pieces (host/patches.py: make_pieces): records
-                         name pieces; the uv AOV maps them back to patches through the piece table */
+     AOV_UV        0|1   write the piece index and the hit's (u, v) on it (the host maps them to
+                         the patch and its (u, v) in float64: host/render.py) */
 #include "records.h"
 #include "bezier.h"
 #include "zbuffer.h"
@@ -59,8 +58,6 @@ __kernel void shade(
     __global const hit_record* zrec,         /* in: winning record per sample */
     __global const world_patch* patches,     /* in: patches, eye at the origin, world axes */
     __global const uint* patch_material,     /* in: material index per patch (piece) */
-    __global const uint* piece_patch,        /* in (PIECES): the patch of each piece */
-    __global const float4* piece_rect,       /* in (PIECES): (u0, v0, du, dv) of each piece on its patch */
     __global const material* materials,      /* in */
     __global const float* lights,            /* in: distant then point lights, 6 floats each */
     int n_distant, int n_point,              /* light counts, read only where N_DISTANT/N_POINT are -1 */
@@ -73,7 +70,7 @@ __kernel void shade(
     , __global float* normal                 /* out: 3 floats per pixel, 0 where empty */
 #endif
 #if AOV_UV
-    , __global float* patch_uv               /* out: patch index, u, v per pixel; -1, 0, 0 where empty */
+    , __global float* patch_uv               /* out: piece index, u, v per pixel; -1, 0, 0 where empty */
 #endif
     )
 {
@@ -123,11 +120,6 @@ __kernel void shade(
     vstore3(n, s, normal);
 #endif
 #if AOV_UV
-#if PIECES
-    float4 q = piece_rect[r.patch];
-    vstore3((float3)((float)piece_patch[r.patch], q.x + q.z * u, q.y + q.w * v), s, patch_uv);
-#else
     vstore3((float3)((float)r.patch, u, v), s, patch_uv);
-#endif
 #endif
 }
