@@ -25,23 +25,8 @@ inline ulong zkey(uint depth_bits, uint payload)
     return ((ulong)depth_bits << 32) | (ulong)payload;
 }
 
-/* The depth word of sample s (the key's high half). */
-inline __global uint* depth_word(__global ulong* zbuf, uint s)
-{
-#ifdef __ENDIAN_LITTLE__
-    return (__global uint*)zbuf + 2 * s + 1;
-#else
-    return (__global uint*)zbuf + 2 * s;
-#endif
-}
-
-/* Early z: a plain read of the sample's depth word first; a deeper leaf cannot win and skips the
-   atomic. The read may be stale, but keys only decrease, so a stale depth is never below the true
-   one; it reads one aligned 32-bit word, so it cannot tear. */
 inline void zbuffer_write(__global ulong* zbuf, uint s, uint depth_bits, uint payload)
 {
-    if (depth_bits > *depth_word(zbuf, s))
-        return;
 #if ZBUF_ATOMIC64
     atom_min(zbuf + s, zkey(depth_bits, payload));
 #else
