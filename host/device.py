@@ -23,7 +23,7 @@ POCL_PLATFORM = "Portable Computing Language"
 PROGRAM_DEFINES = {
     "layout": (),
     "bound_split": ("MAX_LEVEL", "MAX_EYE_SPLITS", "STALL_LEVEL", "LEAF_SIZE", "LEAF_CATMULL", "LEAF_SAMPLES", "REFINE",
-                    "REFINE_TOL", "SUBDIVISION", "ZBUF_ATOMIC64"),
+                    "REFINE_TOL", "SUBDIVISION", "GROUP_COMPACT", "ZBUF_ATOMIC64"),
     "sample": ("LEAF_SAMPLES", "ZBUF_ATOMIC64"),
     "shade": ("ZBUF_ATOMIC64", "N_DISTANT", "N_POINT", "HAS_SPECULAR", "TWO_SIDED", "AOV_NORMAL", "AOV_UV"),
 }
@@ -181,10 +181,11 @@ def check_layout(ctx, queue):
                           f"host/records.py {want} on {describe(ctx.devices[0])}")
 
 
-def kernel_defines(scene, options, atomic64):
+def kernel_defines(scene, options, atomic64, cpu=False):
     """The one dict of -D defines that specialises the kernels to a scene and its options.
     With options.specialise off every feature is compiled in: light counts become kernel arguments
-    (N_DISTANT = N_POINT = -1), specular and both AOVs on (their buffers are then written too)."""
+    (N_DISTANT = N_POINT = -1), specular and both AOVs on (their buffers are then written too).
+    cpu: the device is a CPU (bound_split.cl: GROUP_COMPACT)."""
     kinds = [light.kind for light in scene.lights]
     n_lit = kinds.count("distant") + kinds.count("point")
     used = set(int(m) for m in np.unique(scene.patch_material)) if len(scene.patch_material) else set()
@@ -199,6 +200,7 @@ def kernel_defines(scene, options, atomic64):
         "REFINE": bool(options.refine),
         "REFINE_TOL": REFINE_TOL,
         "SUBDIVISION": SUBDIVISION_FORMS.index(options.subdivision),
+        "GROUP_COMPACT": not cpu,
         "ZBUF_ATOMIC64": bool(atomic64),
         "N_DISTANT": -1 if every else kinds.count("distant"),
         "N_POINT": -1 if every else kinds.count("point"),

@@ -201,7 +201,9 @@ def preprocess(name, options, cpp=None):
 def explain(scene, options, source=False, cpp=None):
     from . import device as devmod
     dev, label, atomic64, zreason = _device_and_zbuffer(options)
-    defines = devmod.kernel_defines(scene, options, atomic64)
+    import pyopencl as cl
+    defines = devmod.kernel_defines(scene, options, atomic64,
+                                    cpu=dev is None or bool(dev.type & cl.device_type.CPU))
     build = {name: devmod.build_options(name, defines) for name in devmod.PROGRAM_DEFINES}
     info = {"scene": scene.path, "device": label,
             "features": [{"feature": f, "value": v, "why": w} for f, v, w in features(scene, options, defines, zreason)],

@@ -21,6 +21,12 @@
                            1 de Casteljau halvings along the rectangle's integer path, O(level);
                            2 Catmull's adds and shifts along the same path, O(level).
                            README "Numerical stability" gives the float32 error of each.
+     GROUP_COMPACT   0|1   1: counters and children are gathered in local memory and appended with one
+                           global atomic per work-group (GPUs, where many work-items would contend
+                           for one counter); 0: one global atomic per work-item and no barriers
+                           (CPUs, where barriers cost more than 2 cores contending: 15% of
+                           bound_split on PoCL). The frames are the same: the z-buffer keeps the
+                           least key whatever order the children are appended in.
      ZBUF_ATOMIC64   0|1   see zbuffer.h
 
    The bound: with every control point in front of the near plane (w > near) the patch lies in the
@@ -391,6 +397,44 @@ __kernel void bound_split(
     uint ws, uint hs,                    /* sample grid */
     float near)
 {
+#if !GROUP_COMPACT
+    /* Each work-item counts and appends its own children with global atomics: no barriers. */
+    uint i = get_global_id(0);
+    if (i >= count) return;
+    work_item it = pool[first + i];
+    float X[16], Y[16], W[16];
+    sample_box box;
+    int along_u = 1;
+    int cls = classify(patches + it.patch, it, ws, hs, near, X, Y, W, &box, &along_u);
+    __global leaf_slot* mine = slots + (size_t)LEAF_SAMPLES * i;
+    if (cls == CLS_LEAF) {
+        uint rejected = 0u;
+        float max_err = 0.0f;
+        uint n = write_leaf(X, Y, W, box, it, ws, near, zbuf, mine, &rejected, &max_err);
+        if (n) atomic_add(stats + STAT_SAMPLES, n);
+        if (rejected) atomic_add(stats + STAT_REJECTED, rejected);
+        if (n) atomic_max(stats + STAT_MAX_ERROR, as_uint(max_err));
+    } else {
+        mine->sample = NO_SAMPLE;
+    }
+    atomic_inc(stats + cls);
+    if (cls == CLS_SPLIT || cls == CLS_EYE_SPLIT) {
+        uint base = atomic_add(top, 2u);
+        if (base + 2u > capacity) { atomic_add(stats + CLS_OVERFLOW, 2u); return; }
+        work_item a = it, b = it;
+        uint step = cls == CLS_EYE_SPLIT ? (1u << 16) : 0u;
+        if (along_u) {
+            a.u0 = 2u * it.u0; b.u0 = a.u0 + 1u;
+            a.levels = b.levels = it.levels + 1u + step;
+        } else {
+            a.v0 = 2u * it.v0; b.v0 = a.v0 + 1u;
+            a.levels = b.levels = it.levels + (1u << 8) + step;
+        }
+        pool[base] = a;
+        pool[base + 1u] = b;
+    }
+#else
+    /* Counters and children gathered per work-group, then one global atomic each. */
     __local uint lstats[NSTATS];  /* class counters, samples written and rejected, max error bits */
     __local uint lchildren, lbase;
     uint lid = get_local_id(0), i = get_global_id(0);
@@ -448,4 +492,5 @@ __kernel void bound_split(
         pool[lbase + my] = a;
         pool[lbase + my + 1u] = b;
     }
+#endif
 }

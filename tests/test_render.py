@@ -224,6 +224,20 @@ def test_bit_identical_across_runs_work_group_sizes_and_zbuffer_modes(teapot):
             assert a.tobytes() == b.tobytes(), kw
 
 
+def test_group_compaction_gives_the_identical_image(teapot, monkeypatch):
+    """bound_split's two ways of appending children (GROUP_COMPACT: per work-group, as GPUs get,
+    or per work-item, as CPUs get) give the same frame: the z-buffer keeps the least key."""
+    kw = dict(width=128, height=128, aovs=("uv", "normal"))
+    cpu = _render(teapot, **kw)
+    plain = patchcl.device.kernel_defines
+    monkeypatch.setattr(patchcl.device, "kernel_defines",
+                        lambda scene, options, atomic64, cpu=False: plain(scene, options, atomic64, cpu=False))
+    gpu = _render(teapot, **kw)
+    assert cpu.stats.defines["GROUP_COMPACT"] is False and gpu.stats.defines["GROUP_COMPACT"] is True
+    for a, b in ((cpu.color, gpu.color), (cpu.z, gpu.z), (cpu.patch, gpu.patch), (cpu.uv, gpu.uv)):
+        assert a.tobytes() == b.tobytes()
+
+
 def test_tiny_budget_gives_the_identical_image(teapot):
     big = _render(teapot, width=200, height=200, aovs=("uv",))
     small = _render(teapot, width=200, height=200, aovs=("uv",), budget_mib=0.2)

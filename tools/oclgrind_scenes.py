@@ -9,6 +9,7 @@ Cases (8x8 to 24x24 pixels; the worklist budget is 1 MiB unless said, see BUDGET
   two-pass           the teapot, zbuffer two-pass, aov uv
   atomic64           the teapot, zbuffer atomic64 (fails where the device lacks 64-bit atomics)
   chunked            the teapot, 24x24, budget_mib 0.2 (tens of chunks); chunked-2p: two-pass
+  teapot-group, chunked-group, refine-group: those cases with GROUP_COMPACT on (as on GPUs)
   lights             the teapot with a point light added (specular as in the file), one-sided
   generic            the teapot, specialise off (every feature compiled in), work-group size 32
   leaf               the teapot, leaf_size 2.5 (leaves writing up to 9 samples)
@@ -115,7 +116,7 @@ def cases():
 
 DEFAULT_CASES = ["layout", "teapot", "two-pass", "chunked", "chunked-2p", "lights", "generic", "leaf",
                  "refine", "refine-leaf", "casteljau", "catmull", "near", "near-refine", "degenerate",
-                 "degenerate-refine", "collapsed", "empty"]
+                 "degenerate-refine", "collapsed", "empty", "teapot-group", "chunked-group", "refine-group"]
 
 
 def lights_scene():
@@ -125,10 +126,24 @@ def lights_scene():
     return patchcl.scene_from_dict(d, path=str(TEAPOT))
 
 
+# Cases run with bound_split's work-group compaction (GROUP_COMPACT, what GPUs get), although
+# Oclgrind's device counts as a CPU too.
+GROUP_COMPACT_CASES = {"teapot-group": "teapot", "chunked-group": "chunked", "refine-group": "refine-leaf"}
+
+
 def render_case(name, device=None):
-    make, kw = cases()[name]
+    from patchcl import device as devmod
+    base = GROUP_COMPACT_CASES.get(name, name)
+    make, kw = cases()[base]
     kw = {"budget_mib": BUDGET_MIB, **kw}
-    return patchcl.render(make(), patchcl.RenderOptions(device=device, **kw))
+    if name not in GROUP_COMPACT_CASES:
+        return patchcl.render(make(), patchcl.RenderOptions(device=device, **kw))
+    plain = devmod.kernel_defines
+    devmod.kernel_defines = lambda scene, options, atomic64, cpu=False: plain(scene, options, atomic64, cpu=False)
+    try:
+        return patchcl.render(make(), patchcl.RenderOptions(device=device, **kw))
+    finally:
+        devmod.kernel_defines = plain
 
 
 def quiet_pyopencl_probe():
@@ -164,7 +179,7 @@ def selftest():
 def main(names):
     if os.environ.get("OCLGRIND_CHECK_API"):
         quiet_pyopencl_probe()
-    table = cases()
+    table = {**cases(), **dict.fromkeys(GROUP_COMPACT_CASES)}
     unknown = [n for n in names if n not in table and n not in ("layout", "selftest")]
     if unknown:
         sys.exit(f"oclgrind_scenes.py: unknown case(s) {', '.join(unknown)} (known: layout {' '.join(table)})")
