@@ -269,7 +269,8 @@ def bench_reference(scene, spec, args, base):
     times = []
     for _ in range(max(1, min(args.runs, 3))):
         t = time.perf_counter()
-        frame = reference.subdivide(scene, n, n)
+        frame = reference.subdivide(scene, n, n, max_level=base.max_level, max_eye_splits=base.max_eye_splits,
+                                    leaf_size=base.leaf_size, refine=base.refine)
         hit = frame.covered
         uv = frame.uv()
         reference.shade(scene, frame.patch[hit], uv[hit][:, 0], uv[hit][:, 1])

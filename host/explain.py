@@ -55,6 +55,8 @@ def _device_and_zbuffer(options):
     try:
         dev = devmod.select_device(options.device)
     except devmod.DeviceError as e:
+        if options.device is not None:
+            raise          # a device asked for by name that is not there is the user's mistake
         dev, label = None, f"none ({e})"
     else:
         label = devmod.describe(dev)

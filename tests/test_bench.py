@@ -172,3 +172,9 @@ def test_bench_runs_the_peer_when_it_can():
     assert e["level"] == 8 and peers["scene_mismatches"] == []
     (o,) = e["ours"]
     assert o["ratio_frame"] > 0 and 0 <= o["depth_rel_mean"] < 0.05 and o["covered_both_px"] > 500
+
+
+def test_explain_refuses_a_device_that_is_not_there():
+    p = run("patchcl", "explain", str(TEAPOT), "--device", "no-such-device")
+    assert p.returncode == 1 and "patchcl: error: --device 'no-such-device'" in p.stderr
+    assert "Traceback" not in p.stderr
