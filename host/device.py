@@ -9,6 +9,7 @@ processes the driver keeps built binaries: PoCL in its kernel cache ($POCL_CACHE
 import functools
 import importlib.resources
 import os
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -167,6 +168,27 @@ def get_kernels(ctx, name, defines):
                               f"with options {' '.join(options)}:\n{e}") from None
         kernels = _built[key] = Kernels(prog)
     return kernels
+
+
+_scratch = {}
+
+
+def scratch_buffer(ctx, role, nbytes):
+    """A read-write device buffer of at least nbytes for one role in a render (the z-buffer, the
+    worklist pool, an output plane), kept for the next render on the same context and thread: a
+    batch of frames allocates its buffers, and the OS clears their pages, once rather than per
+    frame (at 1024x1024 that was about 10% of the frame on PoCL). release_buffers() frees them."""
+    key = (ctx.int_ptr, threading.get_ident(), role)
+    buf = _scratch.get(key)
+    if buf is None or buf.size < nbytes:
+        _scratch.pop(key, None)  # the old one is freed before the larger one is made
+        buf = _scratch[key] = cl.Buffer(ctx, cl.mem_flags.READ_WRITE, max(1, int(nbytes)))
+    return buf
+
+
+def release_buffers():
+    """Free the device buffers kept between renders (scratch_buffer)."""
+    _scratch.clear()
 
 
 def check_layout(ctx, queue):

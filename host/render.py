@@ -159,8 +159,8 @@ def render(scene, options=None):
     clip_g = cl.Buffer(ctx, mf.READ_ONLY, max(1, clip_np.nbytes))
     if len(clip_np):
         events.append(("upload", cl.enqueue_copy(queue, clip_g, clip_np, is_blocking=False)))
-    zbuf_g = cl.Buffer(ctx, mf.READ_WRITE, 8 * n)
-    zrec_g = cl.Buffer(ctx, mf.READ_WRITE, HIT_RECORD.itemsize * n)
+    zbuf_g = devmod.scratch_buffer(ctx, "zbuf", 8 * n)
+    zrec_g = devmod.scratch_buffer(ctx, "zrec", HIT_RECORD.itemsize * n)
     events.append(("clear", cl.enqueue_fill_buffer(queue, zbuf_g, np.uint8(0xFF), 0, 8 * n)))
 
     sub = subdivide(queue, programs, clip_g, len(clip_np), width, height, view.near,
@@ -173,14 +173,13 @@ def render(scene, options=None):
     for stage, ev in events + sub.events + shade_events:
         stage_ms[stage] = stage_ms.get(stage, 0.0) + 1e-6 * (ev.profile.end - ev.profile.start)
         launches[stage] = launches.get(stage, 0) + 1
-    rgba = images["rgba"]
     stats = RenderStats(
         device=devmod.describe(dev), width=width, height=height, patches=len(scene.patches),
         pieces=len(clip_np), pieces_culled=pieces.culled,
         zbuffer="atomic64" if atomic64 else "two-pass", defines=defines, stage_ms=stage_ms,
         launches=launches, build_ms=build_ms, total_ms=total_ms, items_per_level=sub.items_per_level,
         counts=sub.counts, chunks=sub.chunks, peak_worklist_bytes=sub.peak_bytes,
-        budget_bytes=sub.bytes_budget, covered_pixels=int(np.count_nonzero(rgba[..., 3])),
+        budget_bytes=sub.bytes_budget, covered_pixels=int(np.count_nonzero(images["alpha"])),
         samples_written=sub.samples_written, samples_rejected=sub.samples_rejected,
         error_bound_px=devmod.error_bound(options), max_error_px=sub.max_error_samples)
     c = sub.counts
@@ -201,6 +200,6 @@ def render(scene, options=None):
         if hit.any():
             rect = pieces.rect[piece[hit]]
             uv[hit] = rect[:, :2] + rect[:, 2:] * puv[hit][:, 1:].astype(np.float64)
-    return RenderResult(color=np.ascontiguousarray(rgba[..., :3]), alpha=np.ascontiguousarray(rgba[..., 3]),
+    return RenderResult(color=images["color"], alpha=images["alpha"],
                         z=images["depth"], normal=images.get("normal"), patch=patch, uv=uv, stats=stats,
                         view=view, aovs=options.aovs, scene_path=scene.path)

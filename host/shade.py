@@ -3,7 +3,7 @@
 import numpy as np
 import pyopencl as cl
 
-from .device import kernel_work_group_limit
+from .device import kernel_work_group_limit, scratch_buffer
 from .records import MATERIAL
 
 
@@ -54,12 +54,12 @@ def shade(queue, program, defines, zbuf_g, zrec_g, world_np, pieces, scene, view
     background = np.zeros(4, dtype=np.float32)
     background[:3] = scene.background
 
-    outputs = {"rgba": (4,), "depth": ()}
+    outputs = {"color": (3,), "alpha": (), "depth": ()}
     if defines["AOV_NORMAL"]:
         outputs["normal"] = (3,)
     if defines["AOV_UV"]:
         outputs["patch_uv"] = (3,)
-    buffers = {name: cl.Buffer(ctx, mf.WRITE_ONLY, 4 * n * int(np.prod(shape, dtype=int)))
+    buffers = {name: scratch_buffer(ctx, name, 4 * n * int(np.prod(shape, dtype=int)))
                for name, shape in outputs.items()}
     kmax = kernel_work_group_limit(program.shade, queue.device)
     lx = min(16, kmax)

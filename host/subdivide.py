@@ -16,7 +16,7 @@ import time
 import numpy as np
 import pyopencl as cl
 
-from .device import leaf_samples
+from .device import leaf_samples, scratch_buffer
 from .records import EXTRA_STATS, LEAF_SLOT, STAT_NAMES, WORK_ITEM
 
 PROGRESS_SECONDS = 0.5  # --progress prints at most this often
@@ -96,10 +96,10 @@ def subdivide(queue, programs, clip_g, n_patches, ws, hs, near, zbuf_g, zrec_g, 
         return stats
 
     mf = cl.mem_flags
-    pool_g = cl.Buffer(ctx, mf.READ_WRITE, capacity * WORK_ITEM.itemsize)
+    pool_g = scratch_buffer(ctx, "pool", capacity * WORK_ITEM.itemsize)
     slot_bytes = slots_per_item * LEAF_SLOT.itemsize
     slots_cap = max(1, min(max_chunk, 2 * n_patches, 2**16))  # grown as chunks grow, up to max_chunk
-    slots_g = cl.Buffer(ctx, mf.READ_WRITE, slots_cap * slot_bytes)
+    slots_g = scratch_buffer(ctx, "slots", slots_cap * slot_bytes)
     top_g = cl.Buffer(ctx, mf.READ_WRITE, 4)
     n_stats = len(STAT_NAMES) + len(EXTRA_STATS)
     stats_g = cl.Buffer(ctx, mf.READ_WRITE, 4 * n_stats)
@@ -127,7 +127,7 @@ def subdivide(queue, programs, clip_g, n_patches, ws, hs, near, zbuf_g, zrec_g, 
         first = top - k
         if k > slots_cap:
             slots_cap = min(max_chunk, max(k, 2 * slots_cap))
-            slots_g = cl.Buffer(ctx, mf.READ_WRITE, slots_cap * slot_bytes)
+            slots_g = scratch_buffer(ctx, "slots", slots_cap * slot_bytes)
         top_np[0] = top
         cl.enqueue_copy(queue, top_g, top_np)
         gsize = _round_up(k, wg)

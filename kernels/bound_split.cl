@@ -165,8 +165,9 @@ inline int net_folds(const float X[16], const float Y[16], const float W[16])
     return pos && neg;
 }
 
-/* The samples a leaf's bound holds: columns [i0, i0 + ni), rows [j0, j0 + nj). */
-typedef struct { int i0, j0, ni, nj; } sample_box;
+/* The samples a leaf's bound holds: columns [i0, i0 + ni), rows [j0, j0 + nj); folds: REFINE, the
+   leaf (at most one sample wide) has a fold, so a sample may have two surface points in it. */
+typedef struct { int i0, j0, ni, nj, folds; } sample_box;
 
 inline int classify(__global const clip_patch* patch, work_item it, uint ws, uint hs, float near,
                     float X[16], float Y[16], float W[16], sample_box* box, int* along_u)
@@ -214,24 +215,24 @@ inline int classify(__global const clip_patch* patch, work_item it, uint ws, uin
         return CLS_EMPTY;
     float size = fmax(xmax - xmin, ymax - ymin);
     /* With refinement a bound wider than one sample must also hold one sheet of surface, Catmull's
-       one-sample leaves included. */
-#if REFINE
-    if (size <= LEAF_SIZE && (size <= 1.0f || !net_folds(X, Y, W)))
-        return CLS_LEAF;
-#else
-    if (size <= LEAF_SIZE)
-        return CLS_LEAF;
-#endif
+       one-sample leaves included; one at most a sample wide may fold (a silhouette always does),
+       and then Newton starts from several points (write_leaf). */
+    int leaf = size <= LEAF_SIZE;
 #if LEAF_CATMULL
     /* One sample of the whole (unclipped) grid: a box reaching past the frame's edge by half a
        sample or more holds grid points outside it too. */
-    if (ni == 1 && nj == 1 && xmin > -0.5f && xmax < (float)ws + 0.5f && ymin > -0.5f && ymax < (float)hs + 0.5f
-#if REFINE
-        && (size <= 1.0f || !net_folds(X, Y, W))
+    leaf |= ni == 1 && nj == 1 && xmin > -0.5f && xmax < (float)ws + 0.5f && ymin > -0.5f && ymax < (float)hs + 0.5f;
 #endif
-        )
+    box->folds = 0;
+    if (leaf) {
+#if REFINE
+        box->folds = net_folds(X, Y, W);
+        if (size <= 1.0f || !box->folds)
+            return CLS_LEAF;
+#else
         return CLS_LEAF;
 #endif
+    }
     if (straddles) {
         /* Its visible part holds several samples: split, alternately in u and v. */
         *along_u = lu <= lv ? lu < MAX_LEVEL : lv >= MAX_LEVEL;
@@ -251,16 +252,21 @@ inline int classify(__global const clip_patch* patch, work_item it, uint ws, uin
 }
 
 #define REFINE_ITERATIONS 12
+#define REFINE_STOP (REFINE_TOL / 64.0f)  /* a residual this small (samples) needs no more steps */
 #define EDGE_TOL 1e-4f       /* of the leaf: a root this far beyond the patch's edge is still on it */
-#define REFINE_MARGIN 0.5f   /* a root this far outside the leaf's rectangle still counts (its
+#define REFINE_MARGIN 0.5f  /* a root this far outside the leaf's rectangle still counts (its
                                 neighbour, whose bound also holds the sample, finds it too) */
 
 /* Newton on (s, t) in the leaf's rectangle for the surface points that project onto 8 samples at
    once (sx, sy: one lane each, so that the arithmetic is SIMD even where the compiler does not
    vectorise across work-items): the zeros of F = X - sx W, G = Y - sy W, bicubic in the leaf's own
-   control points. A lane stops after a step below 1e-4 of the leaf (the next one would be below
-   float32 rounding). Sets s, t, the depth W(s, t) and the residual in samples; returns the lanes
-   (-1) that converged onto the part of the patch in front of the near plane. */
+   control points, from the start (a, b) of each lane (linear_start: one Newton step from the
+   centre, from values the leaf computes once; or several starts for one sample). Each iteration evaluates
+   F, G, W at the lane's point; a lane stops with a residual below REFINE_STOP, after a step below
+   1e-4 of the leaf (the next one would be below float32 rounding), where the Jacobian vanishes,
+   or from its third point on, a quarter of the leaf beyond the rectangle that counts (a miss).
+   Sets s, t, the depth W(s, t) and the residual in samples at the last point evaluated; returns
+   the lanes (-1) that converged onto the part of the patch in front of the near plane. */
 typedef float8 lanes;
 typedef int8 lane_mask;
 
@@ -286,36 +292,65 @@ inline void offset_partials8(const float c[16], const float w[16], lanes q, cons
     }
 }
 
-inline lane_mask refine8(const float X[16], const float Y[16], const float W[16], lanes sx, lanes sy,
-                         float near, lanes* s, lanes* t, lanes* depth, lanes* err)
+/* The value of sum_ij Bs_i Bt_j c_ij. */
+inline lanes value8(const float c[16], const lanes Bs[4], const lanes Bt[4])
 {
-    lanes a = 0.5f, b = 0.5f, Bs[4], Ds[4], Bt[4], Dt[4];
-    lane_mask live = (lane_mask)(-1);
-    for (int n = 0; n < REFINE_ITERATIONS && any(live); ++n) {
+    lanes v = 0.0f;
+    for (int i = 0; i < 4; ++i)
+        v += Bs[i] * (Bt[0] * c[4 * i] + Bt[1] * c[4 * i + 1] + Bt[2] * c[4 * i + 2] + Bt[3] * c[4 * i + 3]);
+    return v;
+}
+
+/* A component's value and partials at the parameter centre: (v, d/ds, d/dt). */
+inline float3 centre_partials(const float c[16])
+{
+    const float B[4] = {0.125f, 0.375f, 0.375f, 0.125f}, D[4] = {-0.75f, -0.75f, 0.75f, 0.75f};
+    return value_and_partials(c, B, D, B, D);
+}
+
+/* The start for each lane: its sample's solution of F, G linearised at the leaf's centre. */
+inline void linear_start(float3 Xc, float3 Yc, float3 Wc, lanes sx, lanes sy, lanes* a, lanes* b)
+{
+    lanes f = Xc.x - sx * Wc.x, fs = Xc.y - sx * Wc.y, ft = Xc.z - sx * Wc.z;
+    lanes g = Yc.x - sy * Wc.x, gs = Yc.y - sy * Wc.y, gt = Yc.z - sy * Wc.z;
+    lanes det = fs * gt - ft * gs;
+    lane_mask ok = isgreater(fabs(det), (lanes)0.0f);
+    det = select((lanes)1.0f, det, ok);
+    *a = select((lanes)0.5f, clamp(0.5f - (f * gt - g * ft) / det, -1.0f, 2.0f), ok);
+    *b = select((lanes)0.5f, clamp(0.5f - (g * fs - f * gs) / det, -1.0f, 2.0f), ok);
+}
+
+inline lane_mask refine8(const float X[16], const float Y[16], const float W[16], lanes a, lanes b,
+                         lanes sx, lanes sy, float near, lanes* s, lanes* t, lanes* depth, lanes* err)
+{
+    lanes f, fs, ft, g, gs, gt, det;
+    lanes Bs[4], Ds[4], Bt[4], Dt[4];
+    lane_mask live = (lane_mask)(-1), last = (lane_mask)(0);
+    lanes e2 = 0.0f, w = 0.0f;  /* squared residual (times w^2) and depth at each lane's last point */
+    for (int n = 0;; ++n) {
         bernstein3_d8(a, Bs, Ds); bernstein3_d8(b, Bt, Dt);
-        lanes f, fs, ft, g, gs, gt;
         offset_partials8(X, W, sx, Bs, Ds, Bt, Dt, &f, &fs, &ft);
         offset_partials8(Y, W, sy, Bs, Ds, Bt, Dt, &g, &gs, &gt);
-        lanes det = fs * gt - ft * gs;
+        w = select(w, value8(W, Bs, Bt), live);
+        e2 = select(e2, f * f + g * g, live);
+        live &= ~last & isgreater(e2, (REFINE_STOP * REFINE_STOP) * (w * w));
+        /* From the third point on, a lane far outside the rectangle that counts has missed the
+           surface (on the teapot no hit strays more than 0.05 of the leaf beyond it by then). */
+        if (n >= 2)
+            live &= isless(fmax(fabs(a - 0.5f), fabs(b - 0.5f)), (lanes)(0.75f + REFINE_MARGIN));
+        if (n == REFINE_ITERATIONS || !any(live)) break;
+        det = fs * gt - ft * gs;
         live &= isgreater(fabs(det), (lanes)0.0f);
-        det = select((lanes)1.0f, det, live);
-        lanes da = (f * gt - g * ft) / det, db = (g * fs - f * gs) / det;
+        lanes inv = 1.0f / select((lanes)1.0f, det, live);
+        lanes da = (f * gt - g * ft) * inv, db = (g * fs - f * gs) * inv;
         a = select(a, clamp(a - da, -1.0f, 2.0f), live);
         b = select(b, clamp(b - db, -1.0f, 2.0f), live);
-        live &= isgreaterequal(fabs(da) + fabs(db), (lanes)1e-4f);
+        last = live & isless(fabs(da) + fabs(db), (lanes)1e-4f);
     }
-    bernstein3_d8(a, Bs, Ds); bernstein3_d8(b, Bt, Dt);
-    lanes w = 0.0f, fx = 0.0f, gx = 0.0f;
-    for (int i = 0; i < 4; ++i)
-        for (int j = 0; j < 4; ++j) {
-            lanes c = Bs[i] * Bt[j];
-            w += c * W[4 * i + j];
-            fx += c * (X[4 * i + j] - sx * W[4 * i + j]);
-            gx += c * (Y[4 * i + j] - sy * W[4 * i + j]);
-        }
-    *s = a; *t = b; *depth = w;
-    *err = hypot(fx, gx) / w;
-    return isgreater(w, (lanes)near) & islessequal(*err, (lanes)REFINE_TOL)
+    *depth = w;
+    *err = sqrt(e2) / w;
+    *s = a; *t = b;
+    return isgreater(*depth, (lanes)near) & islessequal(*err, (lanes)REFINE_TOL)
          & isgreaterequal(a, (lanes)-REFINE_MARGIN) & islessequal(a, (lanes)(1.0f + REFINE_MARGIN))
          & isgreaterequal(b, (lanes)-REFINE_MARGIN) & islessequal(b, (lanes)(1.0f + REFINE_MARGIN));
 }
@@ -330,35 +365,63 @@ inline uint write_leaf(const float X[16], const float Y[16], const float W[16], 
     int count = min(box.ni * box.nj, (int)LEAF_SAMPLES);  /* the host sizes LEAF_SAMPLES to hold every leaf */
     uint n = 0u;
 #if REFINE
-    /* Newton on the net scaled by a power of two (the same roots; no overflow at any scale). */
+    /* Newton on the net scaled by a power of two (the same roots; no overflow at any scale), in
+       screen coordinates from the box's first sample: sample offsets are small integers, so the
+       residual X - sx W keeps float32's precision wherever the leaf lies on a large frame. */
     float k2 = net_scale(X, Y, W), Xs[16], Ys[16], Ws[16];
-    for (int k = 0; k < 16; ++k) { Xs[k] = k2 * X[k]; Ys[k] = k2 * Y[k]; Ws[k] = k2 * W[k]; }
-    /* The samples in groups of 8, in row order. */
-    for (int k0 = 0; k0 < count; k0 += 8) {
-        int8 k = k0 + (int8)(0, 1, 2, 3, 4, 5, 6, 7);
-        lanes sx = convert_float8(box.i0 + k % box.ni) + 0.5f, sy = convert_float8(box.j0 + k / box.ni) + 0.5f;
-        lanes s, t, depth, err;
-        lane_mask hit = refine8(Xs, Ys, Ws, sx, sy, k2 * near, &s, &t, &depth, &err);
+    float x0 = (float)box.i0 + 0.5f, y0 = (float)box.j0 + 0.5f;
+    for (int k = 0; k < 16; ++k) {
+        Ws[k] = k2 * W[k];
+        Xs[k] = k2 * X[k] - x0 * Ws[k];
+        Ys[k] = k2 * Y[k] - y0 * Ws[k];
+    }
+    float3 Xc = centre_partials(Xs), Yc = centre_partials(Ys), Wc = centre_partials(Ws);
+    int first_u = it.u0 == 0u, last_u = it.u0 == (1u << lu) - 1u;
+    int first_v = it.v0 == 0u, last_v = it.v0 == (1u << lv) - 1u;
+    /* A folding leaf: each of its (at most 4) samples gets 8 starts spread over the rectangle and
+       keeps the nearest root found; otherwise the samples go in groups of 8, in row order. */
+    int groups = box.folds ? count : (count + 7) / 8;
+    for (int q = 0; q < groups; ++q) {
+        int k0 = box.folds ? q : 8 * q;
+        int8 k = box.folds ? (int8)(q) : k0 + (int8)(0, 1, 2, 3, 4, 5, 6, 7);
+        lanes sx = convert_float8(k % box.ni), sy = convert_float8(k / box.ni);
+        lanes a, b, s, t, depth, err;
+        if (box.folds) {
+            linear_start(Xc, Yc, Wc, sx, sy, &a, &b);
+            a = select((lanes)(0.0f, 0.5f, 0.1f, 0.9f, 0.1f, 0.9f, 0.5f, 0.5f), a, (lane_mask)(-1, 0, 0, 0, 0, 0, 0, 0));
+            b = select((lanes)(0.0f, 0.5f, 0.1f, 0.1f, 0.9f, 0.9f, 0.1f, 0.9f), b, (lane_mask)(-1, 0, 0, 0, 0, 0, 0, 0));
+        } else {
+            linear_start(Xc, Yc, Wc, sx, sy, &a, &b);
+        }
+        lane_mask hit = refine8(Xs, Ys, Ws, a, b, sx, sy, k2 * near, &s, &t, &depth, &err);
         depth /= k2;
-        float S[8], T[8], D[8], E[8], SX[8], SY[8];
+        /* A root beyond the patch's own edge belongs to its neighbour; one on the edge (to 1e-4
+           of the leaf) is kept, clamped onto it. */
+        hit &= ~((first_u ? isless(s, (lanes)-EDGE_TOL) : (lane_mask)0) | (last_u ? isgreater(s, (lanes)(1.0f + EDGE_TOL)) : (lane_mask)0)
+                 | (first_v ? isless(t, (lanes)-EDGE_TOL) : (lane_mask)0) | (last_v ? isgreater(t, (lanes)(1.0f + EDGE_TOL)) : (lane_mask)0));
+        if (first_u) s = fmax(s, 0.0f);
+        if (last_u) s = fmin(s, 1.0f);
+        if (first_v) t = fmax(t, 0.0f);
+        if (last_v) t = fmin(t, 1.0f);
+        float S[8], T[8], D[8], E[8];
         int H[8];
-        vstore8(s, 0, S); vstore8(t, 0, T); vstore8(depth, 0, D); vstore8(err, 0, E);
-        vstore8(sx, 0, SX); vstore8(sy, 0, SY); vstore8(hit, 0, H);
-        for (int l = 0; l < 8 && k0 + l < count; ++l) {
-            /* A root beyond the patch's own edge belongs to its neighbour; one on the edge (to
-               1e-4 of the leaf) is kept, clamped onto it. */
-            int first_u = it.u0 == 0u, last_u = it.u0 == (1u << lu) - 1u;
-            int first_v = it.v0 == 0u, last_v = it.v0 == (1u << lv) - 1u;
-            if (!H[l] || (first_u && S[l] < -EDGE_TOL) || (last_u && S[l] > 1.0f + EDGE_TOL)
-                || (first_v && T[l] < -EDGE_TOL) || (last_v && T[l] > 1.0f + EDGE_TOL)) {
+        vstore8(s, 0, S); vstore8(t, 0, T); vstore8(depth, 0, D); vstore8(err, 0, E); vstore8(hit, 0, H);
+        if (box.folds) {
+            /* the nearest hit among the starts goes to lane 0 */
+            int best = -1;
+            for (int l = 0; l < 8; ++l)
+                if (H[l] && (best < 0 || D[l] < D[best])) best = l;
+            H[0] = best >= 0;
+            if (best > 0) { S[0] = S[best]; T[0] = T[best]; D[0] = D[best]; E[0] = E[best]; }
+        }
+        int lanes_used = box.folds ? 1 : min(8, count - k0);
+        for (int l = 0; l < lanes_used; ++l) {
+            if (!H[l]) {
                 ++*rejected;
                 continue;
             }
-            if (first_u) S[l] = fmax(S[l], 0.0f);
-            if (last_u) S[l] = fmin(S[l], 1.0f);
-            if (first_v) T[l] = fmax(T[l], 0.0f);
-            if (last_v) T[l] = fmin(T[l], 1.0f);
-            leaf_slot slot = {(uint)SY[l] * ws + (uint)SX[l], as_uint(D[l]), S[l], T[l]};
+            int kk = k0 + l;
+            leaf_slot slot = {(uint)(box.j0 + kk / box.ni) * ws + (uint)(box.i0 + kk % box.ni), as_uint(D[l]), S[l], T[l]};
             *max_err = fmax(*max_err, E[l]);
             zbuffer_write(zbuf, slot.sample, slot.depth_bits, payload);
             slots[n++] = slot;

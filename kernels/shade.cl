@@ -48,7 +48,8 @@ inline float3 phong(float3 n, float3 V, float3 L, float3 radiance, __global cons
 #if HAS_SPECULAR
     float3 R = 2.0f * nl * n - L;
     float rv = dot(R, V);
-    if (rv > 0.0f) c += (m->ks * powr(rv, m->exponent)) * spec_color;
+    /* rv^e as exp2(e log2 rv): 6x faster than powr on PoCL, relative error below 1e-7 e. */
+    if (rv > 0.0f) c += (m->ks * exp2(m->exponent * log2(rv))) * spec_color;
 #endif
     return c * radiance;
 }
@@ -64,7 +65,8 @@ __kernel void shade(
     float4 ambient,                          /* sum of the ambient lights (colour * intensity) */
     float4 background,                       /* colour of empty pixels (alpha is written as 0) */
     uint width, uint height,
-    __global float4* rgba                    /* out: linear colour, alpha = coverage */
+    __global float* color                    /* out: linear colour, 3 floats per pixel */
+    , __global float* alpha                  /* out: coverage, 1 or 0 */
     , __global float* depth                  /* out: Z, +inf where empty */
 #if AOV_NORMAL
     , __global float* normal                 /* out: 3 floats per pixel, 0 where empty */
@@ -79,7 +81,8 @@ __kernel void shade(
     uint s = y * width + x;
     ulong key = zbuf[s];
     if (key == ZBUF_EMPTY) {
-        rgba[s] = (float4)(background.xyz, 0.0f);
+        vstore3(background.xyz, s, color);
+        alpha[s] = 0.0f;
         depth[s] = INFINITY;
 #if AOV_NORMAL
         vstore3((float3)(0.0f), s, normal);
@@ -114,7 +117,8 @@ __kernel void shade(
         float d2 = dot(d, d);
         col += phong(ns, V, d * rsqrt(d2), l.color / d2, m, base, spec_color);
     }
-    rgba[s] = (float4)(col, 1.0f);
+    vstore3(col, s, color);
+    alpha[s] = 1.0f;
     depth[s] = as_float((uint)(key >> 32));
 #if AOV_NORMAL
     vstore3(n, s, normal);
