@@ -5,8 +5,10 @@ import numpy as np
 WORK_ITEM = np.dtype([("patch", "<u4"), ("u0", "<u4"), ("v0", "<u4"), ("levels", "<u4")])
 CLIP_PATCH = np.dtype([("x", "<f4", 16), ("y", "<f4", 16), ("w", "<f4", 16)])
 WORLD_PATCH = np.dtype([("x", "<f4", 16), ("y", "<f4", 16), ("z", "<f4", 16)])
-LEAF_SLOT = np.dtype([("sample", "<u4"), ("depth_bits", "<u4"), ("s", "<f4"), ("t", "<f4")])
-HIT_RECORD = np.dtype([("patch", "<u4"), ("u", "<f4"), ("v", "<f4"), ("levels", "<u4")])
+LEAF_SLOT = np.dtype([("sample", "<u4"), ("depth_bits", "<u4"), ("s", "<f4"), ("t", "<f4"),
+                      ("normal", "<f4", 3), ("pad", "<u4")])
+HIT_RECORD = np.dtype([("patch", "<u4"), ("u", "<f4"), ("v", "<f4"), ("levels", "<u4"),
+                       ("normal", "<f4", 3), ("pad", "<u4")])
 MATERIAL = np.dtype([("color", "<f4", 3), ("ka", "<f4"), ("kd", "<f4"), ("ks", "<f4"),
                      ("specular_color", "<f4", 3), ("exponent", "<f4")])
 
@@ -25,7 +27,9 @@ def expected_layout():
             CLIP_PATCH.itemsize, CLIP_PATCH.fields["y"][1], CLIP_PATCH.fields["w"][1],
             WORLD_PATCH.itemsize, WORLD_PATCH.fields["y"][1], WORLD_PATCH.fields["z"][1],
             LEAF_SLOT.itemsize, LEAF_SLOT.fields["depth_bits"][1], LEAF_SLOT.fields["t"][1],
+            LEAF_SLOT.fields["normal"][1],
             HIT_RECORD.itemsize, HIT_RECORD.fields["u"][1], HIT_RECORD.fields["levels"][1],
+            HIT_RECORD.fields["normal"][1],
             MATERIAL.itemsize, MATERIAL.fields["ka"][1], MATERIAL.fields["specular_color"][1],
             MATERIAL.fields["exponent"][1]]
 

@@ -163,9 +163,12 @@ def render(scene, options=None):
     zrec_g = devmod.scratch_buffer(ctx, "zrec", HIT_RECORD.itemsize * n)
     events.append(("clear", cl.enqueue_fill_buffer(queue, zbuf_g, np.uint8(0xFF), 0, 8 * n)))
 
-    sub = subdivide(queue, programs, clip_g, len(clip_np), width, height, view.near,
+    world_g = cl.Buffer(ctx, mf.READ_ONLY, max(1, world_np.nbytes))
+    if len(world_np):
+        events.append(("upload", cl.enqueue_copy(queue, world_g, world_np, is_blocking=False)))
+    sub = subdivide(queue, programs, clip_g, world_g, len(clip_np), width, height, view.near,
                     zbuf_g, zrec_g, options)
-    images, shade_events = shade(queue, programs["shade"], defines, zbuf_g, zrec_g, world_np,
+    images, shade_events = shade(queue, programs["shade"], defines, zbuf_g, zrec_g, world_g,
                                  pieces, scene, view)
     total_ms = host_ms + 1e3 * (time.perf_counter() - t0)
 

@@ -32,7 +32,7 @@ def light_records(lights, eye):
     return ambient, packed
 
 
-def shade(queue, program, defines, zbuf_g, zrec_g, world_np, pieces, scene, view):
+def shade(queue, program, defines, zbuf_g, zrec_g, world_g, pieces, scene, view):
     """Shade every pixel. Returns ({output name: numpy array [row][column][...]}, [(stage, event)])."""
     ctx = queue.context
     mf = cl.mem_flags
@@ -46,7 +46,6 @@ def shade(queue, program, defines, zbuf_g, zrec_g, world_np, pieces, scene, view
             array = np.zeros(1, dtype=array.dtype)
         return cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=array)
 
-    world_g = upload(world_np)
     material_g = upload(scene.patch_material[pieces.patch].astype(np.uint32))
     materials_g = upload(material_records(scene.materials))
     ambient, lights = light_records(scene.lights, view.eye)
@@ -61,13 +60,15 @@ def shade(queue, program, defines, zbuf_g, zrec_g, world_np, pieces, scene, view
         outputs["patch_uv"] = (3,)
     buffers = {name: scratch_buffer(ctx, name, 4 * n * int(np.prod(shape, dtype=int)))
                for name, shape in outputs.items()}
+    axes = [np.append(row, 0.0).astype(np.float32) for row in view.camera_from_world[:3, :3]]
     kmax = kernel_work_group_limit(program.shade, queue.device)
     lx = min(16, kmax)
     ly = max(1, min(4, kmax // lx))
     events.append(("shade", program.shade(
         queue, (-(-w // lx) * lx, -(-h // ly) * ly), (lx, ly), zbuf_g, zrec_g, world_g, material_g, materials_g, lights_g,
         np.int32(sum(l.kind == "distant" for l in scene.lights)),
-        np.int32(sum(l.kind == "point" for l in scene.lights)), ambient, background, np.uint32(w), np.uint32(h), *buffers.values())))
+        np.int32(sum(l.kind == "point" for l in scene.lights)), ambient, background, np.uint32(w), np.uint32(h),
+        np.float32(view.focal_px), *axes, *buffers.values())))
     result = {}
     for name, shape in outputs.items():
         result[name] = np.empty((h, w) + shape, dtype=np.float32)

@@ -64,8 +64,9 @@ def schedule(budget_bytes, max_alloc, n_patches, max_level, slots_per_item=1):
     return capacity, min(chunk, max_alloc // slot_bytes)
 
 
-def subdivide(queue, programs, clip_g, n_patches, ws, hs, near, zbuf_g, zrec_g, options):
-    """Run Catmull subdivision of every patch into the z-buffer (zbuf_g: ws*hs keys, zrec_g: records).
+def subdivide(queue, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf_g, zrec_g, options):
+    """Run Catmull subdivision of every patch into the z-buffer (zbuf_g: ws*hs keys, zrec_g: records);
+    clip_g and world_g: the patches raster-homogeneous and in world axes (for the normals).
 
     Returns SubdivisionStats. Raises BudgetError if the budget holds less than the work needs."""
     ctx = queue.context
@@ -134,7 +135,7 @@ def subdivide(queue, programs, clip_g, n_patches, ws, hs, near, zbuf_g, zrec_g, 
         u32 = np.uint32
         stats.events.append(("bound_split", bound_split(
             queue, (gsize,), (wg,), clip_g, pool_g, u32(first), u32(k), top_g,
-            u32(capacity), slots_g, zbuf_g, stats_g, u32(ws), u32(hs), np.float32(near))))
+            u32(capacity), slots_g, zbuf_g, stats_g, u32(ws), u32(hs), np.float32(near), world_g)))
         if payload_min is not None:
             stats.events.append(("payload_min", payload_min(
                 queue, (gsize,), (wg,), pool_g, u32(first), u32(k), slots_g, zbuf_g)))

@@ -355,9 +355,42 @@ inline lane_mask refine8(const float X[16], const float Y[16], const float W[16]
          & isgreaterequal(b, (lanes)-REFINE_MARGIN) & islessequal(b, (lanes)(1.0f + REFINE_MARGIN));
 }
 
+/* The unit normal normalize(dP/du x dP/dv) of the world patch at (u, v), one point per lane, from
+   its difference nets du (3 x 4: rows i + 1 minus i) and dv (4 x 3) as in bezier.h: evaluate_jet
+   and surface_normal (the same float32 precision as evaluating the patch in shading); 0 where the
+   cross product vanishes against the tangents (a collapsed edge: shading takes the limit there). */
+inline void world_normal8(const float du[3][12], const float dv[3][12], lanes u, lanes v, lanes n[3])
+{
+    lanes su = 1.0f - u, sv = 1.0f - v;
+    lanes Bu[4] = {su * su * su, 3.0f * u * su * su, 3.0f * u * u * su, u * u * u};
+    lanes Bv[4] = {sv * sv * sv, 3.0f * v * sv * sv, 3.0f * v * v * sv, v * v * v};
+    lanes Eu[3] = {su * su, 2.0f * u * su, u * u}, Ev[3] = {sv * sv, 2.0f * v * sv, v * v};
+    lanes pu[3], pv[3];
+    for (int c = 0; c < 3; ++c) {
+        lanes a = 0.0f, b = 0.0f;
+        for (int i = 0; i < 3; ++i)
+            a += Eu[i] * (Bv[0] * du[c][4 * i] + Bv[1] * du[c][4 * i + 1] + Bv[2] * du[c][4 * i + 2] + Bv[3] * du[c][4 * i + 3]);
+        for (int i = 0; i < 4; ++i)
+            b += Bu[i] * (Ev[0] * dv[c][3 * i] + Ev[1] * dv[c][3 * i + 1] + Ev[2] * dv[c][3 * i + 2]);
+        pu[c] = a; pv[c] = b;
+    }
+    /* each tangent scaled to about 1 (no underflow or overflow at any scene scale) */
+    lanes ka = 1.0f / fmax(fmax(fabs(pu[0]), fabs(pu[1])), fmax(fabs(pu[2]), (lanes)FLT_MIN));
+    lanes kb = 1.0f / fmax(fmax(fabs(pv[0]), fabs(pv[1])), fmax(fabs(pv[2]), (lanes)FLT_MIN));
+    for (int c = 0; c < 3; ++c) { pu[c] *= ka; pv[c] *= kb; }
+    n[0] = pu[1] * pv[2] - pu[2] * pv[1];
+    n[1] = pu[2] * pv[0] - pu[0] * pv[2];
+    n[2] = pu[0] * pv[1] - pu[1] * pv[0];
+    lanes nn = n[0] * n[0] + n[1] * n[1] + n[2] * n[2];
+    lane_mask ok = isgreater(nn, 1e-12f * (pu[0] * pu[0] + pu[1] * pu[1] + pu[2] * pu[2])
+                                         * (pv[0] * pv[0] + pv[1] * pv[1] + pv[2] * pv[2]));
+    lanes k = select((lanes)0.0f, rsqrt(nn), ok);
+    for (int c = 0; c < 3; ++c) n[c] *= k;
+}
+
 /* Write a leaf's samples into the z-buffer and its slots; returns the samples written. */
 inline uint write_leaf(const float X[16], const float Y[16], const float W[16], sample_box box,
-                       work_item it, uint ws, float near, __global ulong* zbuf,
+                       work_item it, __global const world_patch* world, uint ws, float near, __global ulong* zbuf,
                        __global leaf_slot* slots, uint* rejected, float* max_err)
 {
     uint payload = item_hash(it.patch, it.u0, it.v0, it.levels);
@@ -376,6 +409,20 @@ inline uint write_leaf(const float X[16], const float Y[16], const float W[16], 
         Ys[k] = k2 * Y[k] - y0 * Ws[k];
     }
     float3 Xc = centre_partials(Xs), Yc = centre_partials(Ys), Wc = centre_partials(Ws);
+    /* The world patch's difference nets, for the normals. */
+    float du[3][12], dv[3][12];
+    for (int i = 0; i < 4; ++i)
+        for (int j = 0; j < 4; ++j) {
+            float3 p = (float3)(world->x[4 * i + j], world->y[4 * i + j], world->z[4 * i + j]);
+            if (i < 3) {
+                float3 q = (float3)(world->x[4 * i + j + 4], world->y[4 * i + j + 4], world->z[4 * i + j + 4]);
+                du[0][4 * i + j] = q.x - p.x; du[1][4 * i + j] = q.y - p.y; du[2][4 * i + j] = q.z - p.z;
+            }
+            if (j < 3) {
+                float3 q = (float3)(world->x[4 * i + j + 1], world->y[4 * i + j + 1], world->z[4 * i + j + 1]);
+                dv[0][3 * i + j] = q.x - p.x; dv[1][3 * i + j] = q.y - p.y; dv[2][3 * i + j] = q.z - p.z;
+            }
+        }
     int first_u = it.u0 == 0u, last_u = it.u0 == (1u << lu) - 1u;
     int first_v = it.v0 == 0u, last_v = it.v0 == (1u << lv) - 1u;
     /* A folding leaf: each of its (at most 4) samples gets 8 starts spread over the rectangle and
@@ -403,16 +450,25 @@ inline uint write_leaf(const float X[16], const float Y[16], const float W[16], 
         if (last_u) s = fmin(s, 1.0f);
         if (first_v) t = fmax(t, 0.0f);
         if (last_v) t = fmin(t, 1.0f);
-        float S[8], T[8], D[8], E[8];
+        /* The hit's (u, v) on the patch, as commit records it, and the normal there. */
+        lanes nw[3];
+        world_normal8(du, dv, ldexp((float)it.u0, -(int)lu) + s * ldexp(1.0f, -(int)lu),
+                      ldexp((float)it.v0, -(int)lv) + t * ldexp(1.0f, -(int)lv), nw);
+        lanes nx = nw[0], ny = nw[1], nz = nw[2];
+        float S[8], T[8], D[8], E[8], NX[8], NY[8], NZ[8];
         int H[8];
         vstore8(s, 0, S); vstore8(t, 0, T); vstore8(depth, 0, D); vstore8(err, 0, E); vstore8(hit, 0, H);
+        vstore8(nx, 0, NX); vstore8(ny, 0, NY); vstore8(nz, 0, NZ);
         if (box.folds) {
             /* the nearest hit among the starts goes to lane 0 */
             int best = -1;
             for (int l = 0; l < 8; ++l)
                 if (H[l] && (best < 0 || D[l] < D[best])) best = l;
             H[0] = best >= 0;
-            if (best > 0) { S[0] = S[best]; T[0] = T[best]; D[0] = D[best]; E[0] = E[best]; }
+            if (best > 0) {
+                S[0] = S[best]; T[0] = T[best]; D[0] = D[best]; E[0] = E[best];
+                NX[0] = NX[best]; NY[0] = NY[best]; NZ[0] = NZ[best];
+            }
         }
         int lanes_used = box.folds ? 1 : min(8, count - k0);
         for (int l = 0; l < lanes_used; ++l) {
@@ -421,7 +477,8 @@ inline uint write_leaf(const float X[16], const float Y[16], const float W[16], 
                 continue;
             }
             int kk = k0 + l;
-            leaf_slot slot = {(uint)(box.j0 + kk / box.ni) * ws + (uint)(box.i0 + kk % box.ni), as_uint(D[l]), S[l], T[l]};
+            leaf_slot slot = {(uint)(box.j0 + kk / box.ni) * ws + (uint)(box.i0 + kk % box.ni), as_uint(D[l]),
+                              S[l], T[l], {NX[l], NY[l], NZ[l]}, 0u};
             *max_err = fmax(*max_err, E[l]);
             zbuffer_write(zbuf, slot.sample, slot.depth_bits, payload);
             slots[n++] = slot;
@@ -437,7 +494,7 @@ inline uint write_leaf(const float X[16], const float Y[16], const float W[16], 
         int a = k % box.ni, b = k / box.ni;
         uint i = (uint)(box.i0 + a), j = (uint)(box.j0 + b);
         float sx = (float)i + 0.5f, sy = (float)j + 0.5f;
-        leaf_slot slot = {j * ws + i, depth_bits, 0.5f, 0.5f};
+        leaf_slot slot = {j * ws + i, depth_bits, 0.5f, 0.5f, {0.0f, 0.0f, 0.0f}, 0u};
         *max_err = fmax(*max_err, wc > near ? hypot(xc - sx, yc - sy) : INFINITY);
         zbuffer_write(zbuf, slot.sample, slot.depth_bits, payload);
         slots[n++] = slot;
@@ -458,7 +515,8 @@ __kernel void bound_split(
     __global ulong* zbuf,                /* in/out: the z-buffer, ws * hs keys */
     __global uint* stats,                /* in/out: NSTATS counters */
     uint ws, uint hs,                    /* sample grid */
-    float near)
+    float near,
+    __global const world_patch* world)   /* in: every patch, world axes, eye at the origin (normals) */
 {
 #if !GROUP_COMPACT
     /* Each work-item counts and appends its own children with global atomics: no barriers. */
@@ -473,7 +531,7 @@ __kernel void bound_split(
     if (cls == CLS_LEAF) {
         uint rejected = 0u;
         float max_err = 0.0f;
-        uint n = write_leaf(X, Y, W, box, it, ws, near, zbuf, mine, &rejected, &max_err);
+        uint n = write_leaf(X, Y, W, box, it, world + it.patch, ws, near, zbuf, mine, &rejected, &max_err);
         if (n) atomic_add(stats + STAT_SAMPLES, n);
         if (rejected) atomic_add(stats + STAT_REJECTED, rejected);
         if (n) atomic_max(stats + STAT_MAX_ERROR, as_uint(max_err));
@@ -519,7 +577,7 @@ __kernel void bound_split(
         if (cls == CLS_LEAF) {
             uint rejected = 0u;
             float max_err = 0.0f;
-            uint n = write_leaf(X, Y, W, box, it, ws, near, zbuf, mine, &rejected, &max_err);
+            uint n = write_leaf(X, Y, W, box, it, world + it.patch, ws, near, zbuf, mine, &rejected, &max_err);
             if (n) atomic_add(&lstats[STAT_SAMPLES], n);
             if (rejected) atomic_add(&lstats[STAT_REJECTED], rejected);
             if (n) atomic_max(&lstats[STAT_MAX_ERROR], as_uint(max_err));

@@ -33,23 +33,29 @@ typedef struct {
 } world_patch;
 
 /* The z-buffer's record of a sample's winning leaf: the patch, the hit's (u, v) on it (the leaf's
-   parameter centre, or with REFINE the Newton solution at the sample) and the leaf's levels (its
-   parameter rectangle is 2^-lu x 2^-lv: the texture filter footprint). */
+   parameter centre, or with REFINE the Newton solution at the sample), the leaf's levels (its
+   parameter rectangle is 2^-lu x 2^-lv: the texture filter footprint) and, with REFINE, the unit
+   world normal at the hit (0 where shading must derive it from the patch: without REFINE, and
+   where dP/du x dP/dv vanishes). */
 typedef struct {
     uint patch;
     float u;
     float v;
     uint levels;
+    float normal[3];
+    uint pad;
 } hit_record;
 
-/* One sample written by a leaf: which, the key's depth, and the hit's parameter (s, t) in the leaf's
-   own rectangle ([0, 1]^2 is the leaf). A chunk item has LEAF_SAMPLES slots; unused ones, after the
-   last written, start with NO_SAMPLE. */
+/* One sample written by a leaf: which, the key's depth, the hit's parameter (s, t) in the leaf's
+   own rectangle ([0, 1]^2 is the leaf) and its normal as in hit_record. A chunk item has
+   LEAF_SAMPLES slots; unused ones, after the last written, start with NO_SAMPLE. */
 typedef struct {
     uint sample;
     uint depth_bits;
     float s;
     float t;
+    float normal[3];
+    uint pad;
 } leaf_slot;
 
 #define NO_SAMPLE 0xffffffffu

@@ -43,7 +43,8 @@ __kernel void commit(
         if (zbuf[slot.sample] == zkey(slot.depth_bits, payload)) {
             /* u = (u0 + s) 2^-lu, from two exact terms, rounded once */
             hit_record r = {it.patch, ldexp((float)it.u0, -lu) + ldexp(slot.s, -lu),
-                            ldexp((float)it.v0, -lv) + ldexp(slot.t, -lv), it.levels};
+                            ldexp((float)it.v0, -lv) + ldexp(slot.t, -lv), it.levels,
+                            {slot.normal[0], slot.normal[1], slot.normal[2]}, 0u};
             zrec[slot.sample] = r;
         }
     }

@@ -1,6 +1,8 @@
-/* Deferred shading (thesis chapter 5): one work-item per pixel reads the z-buffer's winning record,
-   evaluates the original patch at the hit's (u, v), and shades it once with Phong's model
-   (two-sided: the normal is turned towards the viewer for shading only).
+/* Deferred shading (thesis chapter 5): one work-item per pixel reads the z-buffer's winning record
+   and shades it once with Phong's model (two-sided: the normal is turned towards the viewer for
+   shading only). With refinement the record holds the world normal (bound_split.cl evaluates the
+   patch at the hit, in lanes) and the point is the sample's ray at the key's depth; otherwise, and where the record has no
+   normal (a collapsed edge), the original patch is evaluated at the hit's (u, v).
    At one sample per pixel the resolve stage is this kernel's write; a filter comes with anti-aliasing.
 
    Compile-time constants (host/device.py: kernel_defines):
@@ -65,6 +67,8 @@ __kernel void shade(
     float4 ambient,                          /* sum of the ambient lights (colour * intensity) */
     float4 background,                       /* colour of empty pixels (alpha is written as 0) */
     uint width, uint height,
+    float focal,                             /* focal length in pixels */
+    float4 right, float4 up, float4 back,    /* camera axes in world space (camera_from_world rows) */
     __global float* color                    /* out: linear colour, 3 floats per pixel */
     , __global float* alpha                  /* out: coverage, 1 or 0 */
     , __global float* depth                  /* out: Z, +inf where empty */
@@ -94,12 +98,21 @@ __kernel void shade(
     }
     hit_record r = zrec[s];
     float u = clamp(r.u, 0.0f, 1.0f), v = clamp(r.v, 0.0f, 1.0f);
-    __global const world_patch* p = patches + r.patch;
-    float3 c[16];
-    for (int k = 0; k < 16; ++k) c[k] = (float3)(p->x[k], p->y[k], p->z[k]);
-    patch_jet j = evaluate_jet(c, u, v);
-    float3 n = surface_normal(j, u, v, c);
-    float3 V = normalize(-j.p);
+    float3 n = vload3(0, r.normal), P;
+    float Z = as_float((uint)(key >> 32));
+    if (dot(n, n) > 0.0f) {
+        float3 ray = (((float)x + 0.5f - 0.5f * (float)width) / focal) * right.xyz
+                   - (((float)y + 0.5f - 0.5f * (float)height) / focal) * up.xyz - back.xyz;
+        P = Z * ray;
+    } else {
+        __global const world_patch* p = patches + r.patch;
+        float3 c[16];
+        for (int k = 0; k < 16; ++k) c[k] = (float3)(p->x[k], p->y[k], p->z[k]);
+        patch_jet j = evaluate_jet(c, u, v);
+        n = surface_normal(j, u, v, c);
+        P = j.p;
+    }
+    float3 V = normalize(-P);
     float3 ns = n;
 #if TWO_SIDED
     if (dot(ns, V) < 0.0f) ns = -ns;
@@ -113,13 +126,13 @@ __kernel void shade(
     }
     for (int k = LIGHTS_DISTANT; k < LIGHTS_DISTANT + LIGHTS_POINT; ++k) {
         light_rec l = read_light(lights, k);
-        float3 d = l.vec - j.p;
+        float3 d = l.vec - P;
         float d2 = dot(d, d);
         col += phong(ns, V, d * rsqrt(d2), l.color / d2, m, base, spec_color);
     }
     vstore3(col, s, color);
     alpha[s] = 1.0f;
-    depth[s] = as_float((uint)(key >> 32));
+    depth[s] = Z;
 #if AOV_NORMAL
     vstore3(n, s, normal);
 #endif
