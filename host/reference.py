@@ -103,30 +103,62 @@ def net_folds(X, Y, W):
 
 
 FOLD_FLAT = 1e-5  # bound_split.cl: a net triangle flat to rounding has no side
-EDGE_TOL = 1e-4  # bound_split.cl: a root this far (of the leaf) beyond its patch's edge is on it
+EDGE_TOL = 1e-4  # bound_split.cl: a root this far (of the leaf) outside its rectangle is still its own
+REFINE_STOP = REFINE_TOL / 64  # bound_split.cl: a residual this small (samples) needs no more steps
+# bound_split.cl: write_leaf's 8 starts for a sample of a folding leaf (the first is linear_start's)
+FOLD_STARTS = np.array([[0.0, 0.5, 0.1, 0.9, 0.1, 0.9, 0.5, 0.5], [0.0, 0.5, 0.1, 0.1, 0.9, 0.9, 0.1, 0.9]])
 
 
-def refine_samples(X, Y, W, sx, sy, near, iterations=12, margin=0.5):
+def refine_samples(X, Y, W, sx, sy, near, folds=None, iterations=12):
     """Newton on the leaf nets (X, Y, W: (N, 16)) for the (s, t) projecting onto samples (sx, sy)
-    (bound_split.cl: refine8). Returns (hit, s, t, depth, residual in samples)."""
+    (bound_split.cl: linear_start, refine8): from the net linearised at the centre, stopping on a
+    residual below REFINE_STOP, after a step below 1e-4, or from the third point on outside the
+    rectangle by a quarter. Where folds (N,) is set, 8 starts and the nearest hit (write_leaf).
+    Returns (hit, s, t, depth, residual in samples); s, t clamped onto the leaf."""
     F, G = X - sx[:, None] * W, Y - sy[:, None] * W
-    a, b = np.full(len(X), 0.5), np.full(len(X), 0.5)
-    live = np.ones(len(X), dtype=bool)
-    for _ in range(iterations):
-        f, fs, ft = _bicubic(F, a, b)
-        g, gs, gt = _bicubic(G, a, b)
-        det = fs * gt - ft * gs
-        live &= np.abs(det) > 0
-        with np.errstate(divide="ignore", invalid="ignore"):
-            da = np.where(live, (f * gt - g * ft) / det, 0.0)
-            db = np.where(live, (g * fs - f * gs) / det, 0.0)
-        a, b = np.clip(a - da, -1.0, 2.0), np.clip(b - db, -1.0, 2.0)
-        live &= np.abs(da) + np.abs(db) >= 1e-4
-    f, g, w = _bicubic(F, a, b)[0], _bicubic(G, a, b)[0], _bicubic(W, a, b)[0]
+    half = np.full(len(X), 0.5)
+    f, fs, ft = _bicubic(F, half, half)
+    g, gs, gt = _bicubic(G, half, half)
+    det = fs * gt - ft * gs
     with np.errstate(divide="ignore", invalid="ignore"):
-        err = np.hypot(f, g) / w
-    hit = (w > near) & (err <= REFINE_TOL) & (a >= -margin) & (a <= 1 + margin) & (b >= -margin) & (b <= 1 + margin)
-    return hit, a, b, w, err
+        ok = np.abs(det) > 0
+        a0 = np.where(ok, np.clip(0.5 - (f * gt - g * ft) / det, -1.0, 2.0), 0.5)
+        b0 = np.where(ok, np.clip(0.5 - (g * fs - f * gs) / det, -1.0, 2.0), 0.5)
+    folds = np.zeros(len(X), dtype=bool) if folds is None else folds
+    best = None
+    for start in range(FOLD_STARTS.shape[1] if folds.any() else 1):
+        a = a0 if start == 0 else np.where(folds, FOLD_STARTS[0, start], a0)
+        b = b0 if start == 0 else np.where(folds, FOLD_STARTS[1, start], b0)
+        live, last = np.ones(len(X), dtype=bool), np.zeros(len(X), dtype=bool)
+        for n in range(iterations + 1):
+            f, fs, ft = _bicubic(F, a, b)
+            g, gs, gt = _bicubic(G, a, b)
+            w = _bicubic(W, a, b)[0]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                e2 = f * f + g * g
+            live &= ~last & (e2 > REFINE_STOP**2 * w * w)
+            if n >= 2:
+                live &= np.maximum(np.abs(a - 0.5), np.abs(b - 0.5)) < 0.75 + EDGE_TOL
+            if n == iterations or not live.any():
+                break
+            det = fs * gt - ft * gs
+            live &= np.abs(det) > 0
+            with np.errstate(divide="ignore", invalid="ignore"):
+                da = np.where(live, (f * gt - g * ft) / det, 0.0)
+                db = np.where(live, (g * fs - f * gs) / det, 0.0)
+            a, b = np.where(live, np.clip(a - da, -1.0, 2.0), a), np.where(live, np.clip(b - db, -1.0, 2.0), b)
+            last = live & (np.abs(da) + np.abs(db) < 1e-4)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            err = np.sqrt(e2) / w
+        hit = ((w > near) & (err <= REFINE_TOL) & (a >= -EDGE_TOL) & (a <= 1 + EDGE_TOL)
+               & (b >= -EDGE_TOL) & (b <= 1 + EDGE_TOL))
+        cur = (hit, np.clip(a, 0, 1), np.clip(b, 0, 1), w, err)
+        if best is None:
+            best = cur
+        else:
+            take = cur[0] & (~best[0] | (cur[3] < best[3]))
+            best = tuple(np.where(take, c, o) for c, o in zip(cur, best))
+    return best
 
 
 def subdivide(scene, width, height, max_level=30, max_eye_splits=48, leaf_size=None, refine=None):
@@ -175,12 +207,9 @@ def subdivide(scene, width, height, max_level=30, max_eye_splits=48, leaf_size=N
         todo &= cls == -1
         size = np.maximum(xmax - xmin, ymax - ymin)
         small = size <= leaf_size
-        if refine:
-            small &= (size <= 1) | ~net_folds(X, Y, W)
         one = (ni == 1) & (nj == 1) & (xmin > -0.5) & (xmax < width + 0.5) & (ymin > -0.5) & (ymax < height + 0.5)
-        if refine:
-            one &= (size <= 1) | ~net_folds(X, Y, W)
-        leaf = todo & (small | ((leaf_size >= 1) & one))
+        folds = net_folds(X, Y, W) if refine else np.zeros(len(X), dtype=bool)
+        leaf = todo & (small | ((leaf_size >= 1) & one)) & ((size <= 1) | ~folds)
         cls[leaf] = 0
         todo &= ~leaf
         eye_cases = todo & straddle
@@ -222,15 +251,8 @@ def subdivide(scene, width, height, max_level=30, max_eye_splits=48, leaf_size=N
             row = j0[k][rep].astype(np.int64) + pos // n_i[rep]
             kk = k[rep]
             if refine:
-                hit, s_, t_, depth, _ = refine_samples(X[kk], Y[kk], W[kk], col + 0.5, row + 0.5, near)
-                first_u, last_u = u0[kk] == 0, u0[kk] == 2**lu[kk] - 1
-                first_v, last_v = v0[kk] == 0, v0[kk] == 2**lv[kk] - 1
-                hit &= ~((first_u & (s_ < -EDGE_TOL)) | (last_u & (s_ > 1 + EDGE_TOL))
-                         | (first_v & (t_ < -EDGE_TOL)) | (last_v & (t_ > 1 + EDGE_TOL)))
-                s_ = np.where(first_u, np.maximum(s_, 0), s_)
-                s_ = np.where(last_u, np.minimum(s_, 1), s_)
-                t_ = np.where(first_v, np.maximum(t_, 0), t_)
-                t_ = np.where(last_v, np.minimum(t_, 1), t_)
+                hit, s_, t_, depth, _ = refine_samples(X[kk], Y[kk], W[kk], col + 0.5, row + 0.5, near,
+                                                       folds=folds[kk])
                 rejected += int((~hit).sum())
                 kk, col, row, s_, t_, depth = kk[hit], col[hit], row[hit], s_[hit], t_[hit], depth[hit]
             else:

@@ -141,13 +141,12 @@ inline float net_scale(const float X[16], const float Y[16], const float W[16])
 
 /* Whether the projected control net turns over: its triangles (two per cell of the net) have both
    orientations on screen, the sign of det[p, q - p, r - p] in raster-homogeneous (X, Y, W) where
-   W > 0. A subpatch with a silhouette (a fold of its image) always does; where none does the image
+   W > 0, on the net scaled by k2 (net_scale). A subpatch with a silhouette (a fold of its image) always does; where none does the image
    is one sheet, so Newton from the centre finds the only surface point behind each sample. */
 #define FOLD_FLAT 1e-5f  /* |det| below this fraction of the product of the edge lengths: flat */
 
-inline int net_folds(const float X[16], const float Y[16], const float W[16])
+inline int net_folds(const float X[16], const float Y[16], const float W[16], float k2)
 {
-    float k2 = net_scale(X, Y, W);
     int pos = 0, neg = 0;
     for (int i = 0; i < 3; ++i)
         for (int j = 0; j < 3; ++j) {
@@ -156,18 +155,21 @@ inline int net_folds(const float X[16], const float Y[16], const float W[16])
             float3 r = k2 * (float3)(X[k + 1], Y[k + 1], W[k + 1]), o = k2 * (float3)(X[k + 5], Y[k + 5], W[k + 5]);
             float3 a1 = q - p, b1 = r - p, a2 = r - o, b2 = q - o;
             float d1 = dot(p, cross(a1, b1)), d2 = dot(o, cross(a2, b2));
-            /* Triangles flat to rounding (a degenerate net, a patch seen edge-on) have no side. */
-            float e1 = FOLD_FLAT * length(p) * length(a1) * length(b1);
-            float e2 = FOLD_FLAT * length(o) * length(a2) * length(b2);
-            pos |= d1 > e1 || d2 > e2;
-            neg |= d1 < -e1 || d2 < -e2;
+            /* Triangles flat to rounding (a degenerate net, a patch seen edge-on) have no side:
+               |d| <= FOLD_FLAT |p| |a| |b|, compared in squares. */
+            float e1 = (FOLD_FLAT * FOLD_FLAT) * dot(p, p) * dot(a1, a1) * dot(b1, b1);
+            float e2 = (FOLD_FLAT * FOLD_FLAT) * dot(o, o) * dot(a2, a2) * dot(b2, b2);
+            int side1 = d1 * d1 > e1, side2 = d2 * d2 > e2;
+            pos |= (side1 && d1 > 0.0f) || (side2 && d2 > 0.0f);
+            neg |= (side1 && d1 < 0.0f) || (side2 && d2 < 0.0f);
         }
     return pos && neg;
 }
 
 /* The samples a leaf's bound holds: columns [i0, i0 + ni), rows [j0, j0 + nj); folds: REFINE, the
-   leaf (at most one sample wide) has a fold, so a sample may have two surface points in it. */
-typedef struct { int i0, j0, ni, nj, folds; } sample_box;
+   leaf (at most one sample wide) has a fold, so a sample may have two surface points in it; k2:
+   REFINE, the leaf's net_scale. */
+typedef struct { int i0, j0, ni, nj, folds; float k2; } sample_box;
 
 inline int classify(__global const clip_patch* patch, work_item it, uint ws, uint hs, float near,
                     float X[16], float Y[16], float W[16], sample_box* box, int* along_u)
@@ -226,7 +228,8 @@ inline int classify(__global const clip_patch* patch, work_item it, uint ws, uin
     box->folds = 0;
     if (leaf) {
 #if REFINE
-        box->folds = net_folds(X, Y, W);
+        box->k2 = net_scale(X, Y, W);
+        box->folds = net_folds(X, Y, W, box->k2);
         if (size <= 1.0f || !box->folds)
             return CLS_LEAF;
 #else
@@ -253,9 +256,9 @@ inline int classify(__global const clip_patch* patch, work_item it, uint ws, uin
 
 #define REFINE_ITERATIONS 12
 #define REFINE_STOP (REFINE_TOL / 64.0f)  /* a residual this small (samples) needs no more steps */
-#define EDGE_TOL 1e-4f       /* of the leaf: a root this far beyond the patch's edge is still on it */
-#define REFINE_MARGIN 0.5f  /* a root this far outside the leaf's rectangle still counts (its
-                                neighbour, whose bound also holds the sample, finds it too) */
+#define EDGE_TOL 1e-4f  /* a root this far (of the leaf) outside the leaf's rectangle is still its own,
+                           clamped onto it; one farther out belongs to the neighbouring leaf (or
+                           patch), whose bound holds the sample too and finds it there */
 
 /* Newton on (s, t) in the leaf's rectangle for the surface points that project onto 8 samples at
    once (sx, sy: one lane each, so that the arithmetic is SIMD even where the compiler does not
@@ -337,7 +340,7 @@ inline lane_mask refine8(const float X[16], const float Y[16], const float W[16]
         /* From the third point on, a lane far outside the rectangle that counts has missed the
            surface (on the teapot no hit strays more than 0.05 of the leaf beyond it by then). */
         if (n >= 2)
-            live &= isless(fmax(fabs(a - 0.5f), fabs(b - 0.5f)), (lanes)(0.75f + REFINE_MARGIN));
+            live &= isless(fmax(fabs(a - 0.5f), fabs(b - 0.5f)), (lanes)(0.75f + EDGE_TOL));
         if (n == REFINE_ITERATIONS || !any(live)) break;
         det = fs * gt - ft * gs;
         live &= isgreater(fabs(det), (lanes)0.0f);
@@ -351,8 +354,8 @@ inline lane_mask refine8(const float X[16], const float Y[16], const float W[16]
     *err = sqrt(e2) / w;
     *s = a; *t = b;
     return isgreater(*depth, (lanes)near) & islessequal(*err, (lanes)REFINE_TOL)
-         & isgreaterequal(a, (lanes)-REFINE_MARGIN) & islessequal(a, (lanes)(1.0f + REFINE_MARGIN))
-         & isgreaterequal(b, (lanes)-REFINE_MARGIN) & islessequal(b, (lanes)(1.0f + REFINE_MARGIN));
+         & isgreaterequal(a, (lanes)-EDGE_TOL) & islessequal(a, (lanes)(1.0f + EDGE_TOL))
+         & isgreaterequal(b, (lanes)-EDGE_TOL) & islessequal(b, (lanes)(1.0f + EDGE_TOL));
 }
 
 /* The unit normal normalize(dP/du x dP/dv) of the world patch at (u, v), one point per lane, from
@@ -401,7 +404,7 @@ inline uint write_leaf(const float X[16], const float Y[16], const float W[16], 
     /* Newton on the net scaled by a power of two (the same roots; no overflow at any scale), in
        screen coordinates from the box's first sample: sample offsets are small integers, so the
        residual X - sx W keeps float32's precision wherever the leaf lies on a large frame. */
-    float k2 = net_scale(X, Y, W), Xs[16], Ys[16], Ws[16];
+    float k2 = box.k2, Xs[16], Ys[16], Ws[16];
     float x0 = (float)box.i0 + 0.5f, y0 = (float)box.j0 + 0.5f;
     for (int k = 0; k < 16; ++k) {
         Ws[k] = k2 * W[k];
@@ -423,15 +426,14 @@ inline uint write_leaf(const float X[16], const float Y[16], const float W[16], 
                 dv[0][3 * i + j] = q.x - p.x; dv[1][3 * i + j] = q.y - p.y; dv[2][3 * i + j] = q.z - p.z;
             }
         }
-    int first_u = it.u0 == 0u, last_u = it.u0 == (1u << lu) - 1u;
-    int first_v = it.v0 == 0u, last_v = it.v0 == (1u << lv) - 1u;
     /* A folding leaf: each of its (at most 4) samples gets 8 starts spread over the rectangle and
        keeps the nearest root found; otherwise the samples go in groups of 8, in row order. */
     int groups = box.folds ? count : (count + 7) / 8;
     for (int q = 0; q < groups; ++q) {
         int k0 = box.folds ? q : 8 * q;
         int8 k = box.folds ? (int8)(q) : k0 + (int8)(0, 1, 2, 3, 4, 5, 6, 7);
-        lanes sx = convert_float8(k % box.ni), sy = convert_float8(k / box.ni);
+        int8 col = k % box.ni, row = k / box.ni;
+        lanes sx = convert_float8(col), sy = convert_float8(row);
         lanes a, b, s, t, depth, err;
         if (box.folds) {
             linear_start(Xc, Yc, Wc, sx, sy, &a, &b);
@@ -442,14 +444,8 @@ inline uint write_leaf(const float X[16], const float Y[16], const float W[16], 
         }
         lane_mask hit = refine8(Xs, Ys, Ws, a, b, sx, sy, k2 * near, &s, &t, &depth, &err);
         depth /= k2;
-        /* A root beyond the patch's own edge belongs to its neighbour; one on the edge (to 1e-4
-           of the leaf) is kept, clamped onto it. */
-        hit &= ~((first_u ? isless(s, (lanes)-EDGE_TOL) : (lane_mask)0) | (last_u ? isgreater(s, (lanes)(1.0f + EDGE_TOL)) : (lane_mask)0)
-                 | (first_v ? isless(t, (lanes)-EDGE_TOL) : (lane_mask)0) | (last_v ? isgreater(t, (lanes)(1.0f + EDGE_TOL)) : (lane_mask)0));
-        if (first_u) s = fmax(s, 0.0f);
-        if (last_u) s = fmin(s, 1.0f);
-        if (first_v) t = fmax(t, 0.0f);
-        if (last_v) t = fmin(t, 1.0f);
+        s = clamp(s, 0.0f, 1.0f);
+        t = clamp(t, 0.0f, 1.0f);
         /* The hit's (u, v) on the patch, as commit records it, and the normal there. */
         lanes nw[3];
         world_normal8(du, dv, ldexp((float)it.u0, -(int)lu) + s * ldexp(1.0f, -(int)lu),
@@ -457,7 +453,9 @@ inline uint write_leaf(const float X[16], const float Y[16], const float W[16], 
         lanes nx = nw[0], ny = nw[1], nz = nw[2];
         float S[8], T[8], D[8], E[8], NX[8], NY[8], NZ[8];
         int H[8];
+        uint I[8];
         vstore8(s, 0, S); vstore8(t, 0, T); vstore8(depth, 0, D); vstore8(err, 0, E); vstore8(hit, 0, H);
+        vstore8(convert_uint8(box.j0 + row) * ws + convert_uint8(box.i0 + col), 0, I);
         vstore8(nx, 0, NX); vstore8(ny, 0, NY); vstore8(nz, 0, NZ);
         if (box.folds) {
             /* the nearest hit among the starts goes to lane 0 */
@@ -476,9 +474,7 @@ inline uint write_leaf(const float X[16], const float Y[16], const float W[16], 
                 ++*rejected;
                 continue;
             }
-            int kk = k0 + l;
-            leaf_slot slot = {(uint)(box.j0 + kk / box.ni) * ws + (uint)(box.i0 + kk % box.ni), as_uint(D[l]),
-                              S[l], T[l], {NX[l], NY[l], NZ[l]}, 0u};
+            leaf_slot slot = {I[l], as_uint(D[l]), S[l], T[l], {NX[l], NY[l], NZ[l]}, 0u};
             *max_err = fmax(*max_err, E[l]);
             zbuffer_write(zbuf, slot.sample, slot.depth_bits, payload);
             slots[n++] = slot;
