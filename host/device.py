@@ -170,6 +170,14 @@ def get_kernels(ctx, name, defines):
     return kernels
 
 
+def launch(queue, kernel, global_size, local_size, *args):
+    """Enqueue kernel(*args) on global_size x local_size work-items; returns its event. The same
+    as pyopencl's kernel(queue, ...) call, which costs about 0.25 ms of host time per launch on
+    PoCL (against 0.02 ms here): at 512x512 that was a sixth of the frame."""
+    kernel.set_args(*args)
+    return cl.enqueue_nd_range_kernel(queue, kernel, global_size, local_size)
+
+
 _scratch = {}
 
 

@@ -3,7 +3,7 @@
 import numpy as np
 import pyopencl as cl
 
-from .device import kernel_work_group_limit, scratch_buffer
+from .device import kernel_work_group_limit, launch, scratch_buffer
 from .records import MATERIAL
 
 
@@ -64,8 +64,8 @@ def shade(queue, program, defines, zbuf_g, zrec_g, world_g, pieces, scene, view)
     kmax = kernel_work_group_limit(program.shade, queue.device)
     lx = min(16, kmax)
     ly = max(1, min(4, kmax // lx))
-    events.append(("shade", program.shade(
-        queue, (-(-w // lx) * lx, -(-h // ly) * ly), (lx, ly), zbuf_g, zrec_g, world_g, material_g, materials_g, lights_g,
+    events.append(("shade", launch(
+        queue, program.shade, (-(-w // lx) * lx, -(-h // ly) * ly), (lx, ly), zbuf_g, zrec_g, world_g, material_g, materials_g, lights_g,
         np.int32(sum(l.kind == "distant" for l in scene.lights)),
         np.int32(sum(l.kind == "point" for l in scene.lights)), ambient, background, np.uint32(w), np.uint32(h),
         np.float32(view.focal_px), *axes, *buffers.values())))

@@ -16,7 +16,7 @@ import time
 import numpy as np
 import pyopencl as cl
 
-from .device import leaf_samples, scratch_buffer
+from .device import launch, leaf_samples, scratch_buffer
 from .records import EXTRA_STATS, LEAF_SLOT, STAT_NAMES, WORK_ITEM
 
 PROGRESS_SECONDS = 0.5  # --progress prints at most this often
@@ -133,14 +133,14 @@ def subdivide(queue, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf_g,
         cl.enqueue_copy(queue, top_g, top_np)
         gsize = _round_up(k, wg)
         u32 = np.uint32
-        stats.events.append(("bound_split", bound_split(
-            queue, (gsize,), (wg,), clip_g, pool_g, u32(first), u32(k), top_g,
+        stats.events.append(("bound_split", launch(
+            queue, bound_split, (gsize,), (wg,), clip_g, pool_g, u32(first), u32(k), top_g,
             u32(capacity), slots_g, zbuf_g, stats_g, u32(ws), u32(hs), np.float32(near), world_g)))
         if payload_min is not None:
-            stats.events.append(("payload_min", payload_min(
-                queue, (gsize,), (wg,), pool_g, u32(first), u32(k), slots_g, zbuf_g)))
-        stats.events.append(("commit", commit(
-            queue, (gsize,), (wg,), pool_g, u32(first), u32(k), slots_g, zbuf_g, zrec_g)))
+            stats.events.append(("payload_min", launch(
+                queue, payload_min, (gsize,), (wg,), pool_g, u32(first), u32(k), slots_g, zbuf_g)))
+        stats.events.append(("commit", launch(
+            queue, commit, (gsize,), (wg,), pool_g, u32(first), u32(k), slots_g, zbuf_g, zrec_g)))
         cl.enqueue_copy(queue, top_np, top_g)  # blocking: the one counter read per chunk
         if int(top_np[0]) > capacity:
             raise RuntimeError(f"internal error: the pool overflowed at level {level}")
