@@ -6,7 +6,8 @@ K items from its end, then moves the children (at most 2K) down over the consume
 items stay contiguous; the children are processed before the rest of their level (depth first
 over chunks). Each level in flight keeps at most K unprocessed items, and there are at most
 2 * max_level levels, so with K = (capacity - roots) / (2 * max_level + 4) the pool never runs out,
-whatever the image size, and no work is ever dropped. One counter (the pool top) is read per chunk.
+whatever the image size, and no work is ever dropped. One counter (children appended) is read per
+chunk; arguments that stay for the frame are set once.
 """
 from dataclasses import dataclass, field
 import math
@@ -16,7 +17,7 @@ import time
 import numpy as np
 import pyopencl as cl
 
-from .device import launch, leaf_samples, scratch_buffer
+from .device import leaf_samples, scratch_buffer
 from .records import EXTRA_STATS, LEAF_SLOT, STAT_NAMES, WORK_ITEM
 
 PROGRESS_SECONDS = 0.5  # --progress prints at most this often
@@ -101,7 +102,8 @@ def subdivide(queue, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf_g,
     slot_bytes = slots_per_item * LEAF_SLOT.itemsize
     slots_cap = max(1, min(max_chunk, 2 * n_patches, 2**16))  # grown as chunks grow, up to max_chunk
     slots_g = scratch_buffer(ctx, "slots", slots_cap * slot_bytes)
-    top_g = cl.Buffer(ctx, mf.READ_WRITE, 4)
+    appended_g = cl.Buffer(ctx, mf.READ_WRITE, 4)  # children appended so far (bound_split.cl)
+    cl.enqueue_fill_buffer(queue, appended_g, np.uint32(0), 0, 4)
     n_stats = len(STAT_NAMES) + len(EXTRA_STATS)
     stats_g = cl.Buffer(ctx, mf.READ_WRITE, 4 * n_stats)
     cl.enqueue_fill_buffer(queue, stats_g, np.uint32(0), 0, 4 * n_stats)
@@ -115,8 +117,17 @@ def subdivide(queue, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf_g,
     payload_min = None if programs["atomic64"] else programs["sample"].payload_min
     wg = options.work_group_size
     item = WORK_ITEM.itemsize
-    top_np = np.zeros(1, dtype=np.uint32)
+    appended_np = np.zeros(1, dtype=np.uint32)
+    appended = 0
+    u32 = np.uint32
+    # Arguments that stay for the frame are set once (clSetKernelArg costs about 12 us on PoCL).
+    bound_split.set_args(clip_g, pool_g, u32(0), u32(0), u32(0), appended_g, u32(0), u32(capacity),
+                         slots_g, zbuf_g, stats_g, u32(ws), u32(hs), np.float32(near), world_g)
+    commit.set_args(pool_g, u32(0), u32(0), slots_g, zbuf_g, zrec_g)
+    if payload_min is not None:
+        payload_min.set_args(pool_g, u32(0), u32(0), slots_g, zbuf_g)
 
+    slots_changed = False
     next_report = time.monotonic()
     segments = [(0, n_patches, 0)]  # (offset, count, level); the last one ends at the pool top
     while segments:
@@ -129,22 +140,25 @@ def subdivide(queue, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf_g,
         if k > slots_cap:
             slots_cap = min(max_chunk, max(k, 2 * slots_cap))
             slots_g = scratch_buffer(ctx, "slots", slots_cap * slot_bytes)
-        top_np[0] = top
-        cl.enqueue_copy(queue, top_g, top_np)
+            slots_changed = True
         gsize = _round_up(k, wg)
-        u32 = np.uint32
-        stats.events.append(("bound_split", launch(
-            queue, bound_split, (gsize,), (wg,), clip_g, pool_g, u32(first), u32(k), top_g,
-            u32(capacity), slots_g, zbuf_g, stats_g, u32(ws), u32(hs), np.float32(near), world_g)))
-        if payload_min is not None:
-            stats.events.append(("payload_min", launch(
-                queue, payload_min, (gsize,), (wg,), pool_g, u32(first), u32(k), slots_g, zbuf_g)))
-        stats.events.append(("commit", launch(
-            queue, commit, (gsize,), (wg,), pool_g, u32(first), u32(k), slots_g, zbuf_g, zrec_g)))
-        cl.enqueue_copy(queue, top_np, top_g)  # blocking: the one counter read per chunk
-        if int(top_np[0]) > capacity:
+        for arg, value in ((2, first), (3, k), (4, top), (6, appended)):
+            bound_split.set_arg(arg, u32(value))
+        if slots_changed:
+            for kernel, arg in ((bound_split, 8), (commit, 3)) + (((payload_min, 3),) if payload_min else ()):
+                kernel.set_arg(arg, slots_g)
+            slots_changed = False
+        stats.events.append(("bound_split", cl.enqueue_nd_range_kernel(queue, bound_split, (gsize,), (wg,))))
+        for kernel in (payload_min, commit):
+            if kernel is not None:
+                kernel.set_arg(1, u32(first))
+                kernel.set_arg(2, u32(k))
+                stats.events.append((kernel.function_name, cl.enqueue_nd_range_kernel(queue, kernel, (gsize,), (wg,))))
+        cl.enqueue_copy(queue, appended_np, appended_g)  # blocking: the one counter read per chunk
+        children = (int(appended_np[0]) - appended) % 2**32
+        appended = int(appended_np[0])
+        if top + children > capacity:
             raise RuntimeError(f"internal error: the pool overflowed at level {level}")
-        children = int(top_np[0]) - top
 
         while len(stats.items_per_level) <= level:
             stats.items_per_level.append(0)

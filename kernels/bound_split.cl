@@ -503,9 +503,11 @@ inline uint write_leaf(const float X[16], const float Y[16], const float W[16], 
 
 __kernel void bound_split(
     __global const clip_patch* patches,  /* in: every patch, raster-homogeneous */
-    __global work_item* pool,            /* in: items [first, first + count); out: children at *top */
+    __global work_item* pool,            /* in: items [first, first + count); out: children from top */
     uint first, uint count,
-    __global uint* top,                  /* in/out: first free pool index (children are appended) */
+    uint top,                            /* first free pool index: children are appended from here */
+    __global uint* appended,             /* in/out: pool items appended so far in the frame (a running count) */
+    uint appended0,                      /* its value before this launch */
     uint capacity,                       /* pool size in items */
     __global leaf_slot* slots,           /* out: slots[LEAF_SAMPLES * i ...]: what item first + i wrote */
     __global ulong* zbuf,                /* in/out: the z-buffer, ws * hs keys */
@@ -536,7 +538,7 @@ __kernel void bound_split(
     }
     atomic_inc(stats + cls);
     if (cls == CLS_SPLIT || cls == CLS_EYE_SPLIT) {
-        uint base = atomic_add(top, 2u);
+        uint base = top + (atomic_add(appended, 2u) - appended0);
         if (base + 2u > capacity) { atomic_add(stats + CLS_OVERFLOW, 2u); return; }
         work_item a = it, b = it;
         uint step = cls == CLS_EYE_SPLIT ? (1u << 16) : 0u;
@@ -586,7 +588,7 @@ __kernel void bound_split(
     }
     barrier(CLK_LOCAL_MEM_FENCE);
     if (lid == 0) {
-        lbase = lchildren ? atomic_add(top, lchildren) : 0u;
+        lbase = lchildren ? top + (atomic_add(appended, lchildren) - appended0) : 0u;
         if (lbase + lchildren > capacity) {
             lstats[CLS_OVERFLOW] += lchildren;
             lbase = capacity;  /* marks: write nothing */
