@@ -11,6 +11,7 @@ import numpy as np
 
 from .camera import make_view
 from .device import REFINE_TOL, STALL_LEVEL
+from .subdivide import root_items, root_level
 from .patches import clip_xyw, front_bound, make_pieces
 from .records import STAT_NAMES, item_hash
 
@@ -172,9 +173,11 @@ def subdivide(scene, width, height, max_level=30, max_eye_splits=48, leaf_size=N
     clip = clip_points(pieces.ctrl, view)
     near = view.near
     counts = dict.fromkeys(STAT_NAMES, 0)
-    patch = np.arange(len(clip), dtype=np.int64)
-    u0 = np.zeros_like(patch); v0 = np.zeros_like(patch)
-    lu = np.zeros_like(patch); lv = np.zeros_like(patch); eye = np.zeros_like(patch)
+    roots = root_items(len(clip), root_level(len(clip), max_level, width * height))
+    patch = roots["patch"].astype(np.int64)
+    u0, v0 = roots["u0"].astype(np.int64), roots["v0"].astype(np.int64)
+    lu, lv = roots["levels"].astype(np.int64) & 0xFF, (roots["levels"].astype(np.int64) >> 8) & 0xFF
+    eye = np.zeros_like(patch)
     leaves = []
     items_per_level = []
     rejected = 0

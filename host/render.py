@@ -42,7 +42,8 @@ class RenderStats:
     launches: dict                        # stage -> number of launches
     build_ms: float                       # program builds (0 when cached in this process)
     total_ms: float                       # wall time of render(), builds excluded
-    items_per_level: list                 # subpatches processed at each subdivision level
+    root_level: int                       # each piece started as its 2^L x 2^L subpatches (subdivide.root_level)
+    items_per_level: list                 # subpatches processed at each level, from those roots
     counts: dict                          # subpatch classes (records.py: STAT_NAMES)
     chunks: int
     peak_worklist_bytes: int
@@ -68,7 +69,8 @@ class RenderStats:
             share = 100.0 * ms / self.total_ms if self.total_ms else 0.0
             lines.append(f"  {stage:<12} {self.launches[stage]:>8} {ms:>12.3f} {share:>11.1f}")
         lines.append(f"  {'host+other':<12} {'':>8} {self.total_ms - sum(self.stage_ms.values()):>12.3f}")
-        lines.append("subpatches per level: " + " ".join(str(n) for n in self.items_per_level))
+        lines.append(f"subpatches per level from {4**self.root_level} per piece: "
+                     + " ".join(str(n) for n in self.items_per_level))
         c = self.counts
         lines += [f"leaves       {c['leaves']}, {self.samples_written} samples written"
                   + (f", {self.samples_rejected} rejected by refinement" if self.samples_rejected else "")
@@ -181,7 +183,7 @@ def render(scene, options=None):
         pieces=len(clip_np), pieces_culled=pieces.culled,
         zbuffer="atomic64" if atomic64 else "two-pass", defines=defines, stage_ms=stage_ms,
         launches=launches, build_ms=build_ms, total_ms=total_ms, items_per_level=sub.items_per_level,
-        counts=sub.counts, chunks=sub.chunks, peak_worklist_bytes=sub.peak_bytes,
+        counts=sub.counts, root_level=sub.root_level, chunks=sub.chunks, peak_worklist_bytes=sub.peak_bytes,
         budget_bytes=sub.bytes_budget, covered_pixels=int(np.count_nonzero(images["alpha"])),
         samples_written=sub.samples_written, samples_rejected=sub.samples_rejected,
         error_bound_px=devmod.error_bound(options), max_error_px=sub.max_error_samples)

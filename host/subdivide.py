@@ -42,6 +42,7 @@ class SubdivisionStats:
     samples_rejected: int = 0                             # refine: samples a leaf's surface misses
     max_error_samples: float = 0.0                        # largest sample-to-surface-point distance
     chunks: int = 0
+    root_level: int = 0                                   # each patch started as 4^root_level subpatches
     peak_items: int = 0
     pool_capacity: int = 0
     bytes_budget: int = 0
@@ -51,6 +52,35 @@ class SubdivisionStats:
 
 def _round_up(n, m):
     return (n + m - 1) // m * m
+
+
+# The first launch starts from patches split uniformly on the device into 4^L subpatches each, as
+# many levels L (at most MAX_ROOT_LEVEL) as keep the roots within ROOT_ITEMS and one per
+# ROOT_SAMPLES samples: the first levels of a small scene then cost one launch and one host round
+# trip instead of one each (a host round trip between chunks is about 0.4 ms on PoCL).
+ROOT_ITEMS = 2048
+ROOT_SAMPLES = 64
+MAX_ROOT_LEVEL = 3
+
+
+def root_level(n_patches, max_level, samples):
+    """L: each patch starts as its 2^L x 2^L subpatches."""
+    most = min(ROOT_ITEMS, samples // ROOT_SAMPLES)
+    level = 0
+    while level < min(MAX_ROOT_LEVEL, max_level) and n_patches * 4 ** (level + 1) <= most:
+        level += 1
+    return level
+
+
+def root_items(n_patches, level):
+    """The roots: (patch, u0, v0, levels) of each patch's 2^L x 2^L subpatches, patch by patch."""
+    side = 2**level
+    roots = np.zeros(n_patches * side * side, dtype=WORK_ITEM)
+    roots["patch"] = np.repeat(np.arange(n_patches, dtype=np.uint32), side * side)
+    roots["u0"] = np.tile(np.repeat(np.arange(side, dtype=np.uint32), side), n_patches)
+    roots["v0"] = np.tile(np.arange(side, dtype=np.uint32), side * n_patches)
+    roots["levels"] = level | (level << 8)
+    return roots
 
 
 def schedule(budget_bytes, max_alloc, n_patches, max_level, slots_per_item=1):
@@ -77,11 +107,13 @@ def subdivide(queue, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf_g,
     memory_cap = int(POOL_MEMORY_FRACTION * ctx.devices[0].global_mem_size)
     capped = memory_cap < stats.bytes_budget
     stats.bytes_budget = min(stats.bytes_budget, memory_cap)
-    capacity, max_chunk = schedule(stats.bytes_budget, ctx.devices[0].max_mem_alloc_size, n_patches,
+    stats.root_level = root_level(n_patches, options.max_level, ws * hs)
+    n_roots = n_patches * 4**stats.root_level
+    capacity, max_chunk = schedule(stats.bytes_budget, ctx.devices[0].max_mem_alloc_size, n_roots,
                                    options.max_level, slots_per_item)
-    if capacity < MIN_BUDGET_ITEMS + n_patches or max_chunk < 1:
+    if capacity < MIN_BUDGET_ITEMS + n_roots or max_chunk < 1:
         depth = 2 * options.max_level + 4
-        need = (MIN_BUDGET_ITEMS + n_patches) * (WORK_ITEM.itemsize + slots_per_item * LEAF_SLOT.itemsize / depth)
+        need = (MIN_BUDGET_ITEMS + n_roots) * (WORK_ITEM.itemsize + slots_per_item * LEAF_SLOT.itemsize / depth)
         need_mib = math.ceil(need / 2**20 * 1000 + 1) / 1000
         if capped:
             raise BudgetError(f"{n_patches} pieces need a worklist of at least {need_mib:.3f} MiB, more than "
@@ -100,7 +132,7 @@ def subdivide(queue, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf_g,
     mf = cl.mem_flags
     pool_g = scratch_buffer(ctx, "pool", capacity * WORK_ITEM.itemsize)
     slot_bytes = slots_per_item * LEAF_SLOT.itemsize
-    slots_cap = max(1, min(max_chunk, 2 * n_patches, 2**16))  # grown as chunks grow, up to max_chunk
+    slots_cap = max(1, min(max_chunk, 2 * n_roots, 2**16))  # grown as chunks grow, up to max_chunk
     slots_g = scratch_buffer(ctx, "slots", slots_cap * slot_bytes)
     appended_g = cl.Buffer(ctx, mf.READ_WRITE, 4)  # children appended so far (bound_split.cl)
     cl.enqueue_fill_buffer(queue, appended_g, np.uint32(0), 0, 4)
@@ -108,8 +140,7 @@ def subdivide(queue, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf_g,
     stats_g = cl.Buffer(ctx, mf.READ_WRITE, 4 * n_stats)
     cl.enqueue_fill_buffer(queue, stats_g, np.uint32(0), 0, 4 * n_stats)
 
-    roots = np.zeros(n_patches, dtype=WORK_ITEM)
-    roots["patch"] = np.arange(n_patches, dtype=np.uint32)
+    roots = root_items(n_patches, stats.root_level)
     stats.events.append(("upload", cl.enqueue_copy(queue, pool_g, roots)))
 
     bound_split = programs["bound_split"].bound_split
@@ -129,7 +160,7 @@ def subdivide(queue, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf_g,
 
     slots_changed = False
     next_report = time.monotonic()
-    segments = [(0, n_patches, 0)]  # (offset, count, level); the last one ends at the pool top
+    segments = [(0, n_roots, 0)]  # (offset, count, level); the last one ends at the pool top
     while segments:
         off, n, level = segments.pop()
         top = off + n

@@ -305,12 +305,12 @@ def _samples(r):
 
 
 def test_point_patches_cover_at_most_their_sample(mode):
-    """All 16 control points equal: a point. It terminates at level 0 (its bound holds one or no
+    """All 16 control points equal: a point. It terminates at its roots (each bound holds one or no
     sample point); the one exactly on sample (32, 32) covers at most that pixel (at depth 5, normal
     the documented fallback +z), the other nothing."""
     scene = _load("degenerate_point.json")
     r, _ = _render(scene, mode)
-    assert sum(r.stats.items_per_level) <= 2
+    assert sum(r.stats.items_per_level) <= 2 * 4**r.stats.root_level
     hit = r.alpha == 1
     assert np.argwhere(hit).tolist() in ([], [[32, 32]])
     if hit.any():
@@ -409,7 +409,7 @@ def test_patches_wholly_behind_the_camera(mode):
     r, _ = _render(scene, mode)
     culled_on_host = getattr(r.stats, "pieces_culled", 0)
     assert culled_on_host + r.stats.counts["behind_eye"] == 3
-    assert sum(r.stats.items_per_level) == 3 - culled_on_host
+    assert sum(r.stats.items_per_level) == (3 - culled_on_host) * 4**r.stats.root_level
     assert not (r.alpha == 1).any()
 
 

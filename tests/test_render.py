@@ -240,7 +240,7 @@ def test_group_compaction_gives_the_identical_image(teapot, monkeypatch):
 
 def test_tiny_budget_gives_the_identical_image(teapot):
     big = _render(teapot, width=200, height=200, aovs=("uv",))
-    small = _render(teapot, width=200, height=200, aovs=("uv",), budget_mib=0.3)
+    small = _render(teapot, width=200, height=200, aovs=("uv",), budget_mib=0.4)
     assert small.stats.chunks > 3 * len(small.stats.items_per_level)
     assert small.stats.peak_worklist_bytes <= small.stats.budget_bytes
     for a, b in ((big.color, small.color), (big.z, small.z), (big.patch, small.patch), (big.uv, small.uv)):
@@ -257,7 +257,8 @@ def test_statistics_count_what_happened():
                        near=0.5)
     r = _render(scene, width=64, height=64)
     c = r.stats.counts
-    assert r.stats.pieces_culled == 2 and r.stats.pieces == 2 == r.stats.items_per_level[0]
+    assert r.stats.pieces_culled == 2 and r.stats.pieces == 2
+    assert r.stats.items_per_level[0] == 2 * 4**r.stats.root_level  # each piece starts as 4^L roots
     assert c["behind_eye"] >= 1 and c["offscreen"] >= 1 and c["eye_splits"] >= 1
     assert r.stats.samples_written >= 21 * 21 and r.stats.covered_pixels >= 21 * 21
 
@@ -320,7 +321,8 @@ def test_near_plane_cuts_match_the_reference(teapot, camera):
     size = 128
     ref = reference.subdivide(scene, size, size)
     r = _render(scene, width=size, height=size)
-    assert r.stats.counts["eye_splits"] > 0
+    # The near plane cuts subpatches on the device (eye splits), or pieces on the host.
+    assert r.stats.counts["eye_splits"] > 0 or r.stats.pieces_culled > 0
     mismatch = (r.alpha == 1) ^ ref.covered
     assert mismatch.sum() <= 0.002 * ref.covered.sum()
     both = (r.alpha == 1) & ref.covered
