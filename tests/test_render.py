@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 import patchcl
-from patchcl import reference
+from patchcl import reference, truth
 from conftest import flat_patch, make_scene
 
 
@@ -397,3 +397,17 @@ def test_floor_under_a_level_camera_is_complete():
     assert r.stats.pieces > 1 and r.stats.counts["eye_discards"] == 0
     assert np.array_equal(r.alpha == 1, ref.covered)
     assert (r.alpha[66:] == 1).all()   # everything below the horizon (row 64) but its own row or two
+
+
+def test_folding_one_sample_leaves_take_the_nearest_sheet(teapot):
+    """At 1024x1024 the lid's rim folds over itself along row 426 (columns 471-498): leaves there are
+    at most a sample wide and fold, and Newton from one start found the far sheet (depth off by up
+    to 1.4e-3 on 28 pixels). Several starts keep the nearest root: the band matches the float64
+    ray cast."""
+    r = _render(teapot, width=1024, height=1024)
+    j, i = np.mgrid[420:433, 460:511]
+    t = truth.cast_points(teapot, 1024, 1024, i + 0.5, j + 0.5)
+    both = (r.alpha[j, i] == 1) & t["hit"]
+    assert both.sum() >= 0.95 * t["hit"].sum() > 0
+    rel = np.abs(r.z[j, i][both] - t["z"][both]) / t["z"][both]
+    assert rel.max() <= 1e-5, f"depth off by {rel.max():.2e}"
