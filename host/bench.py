@@ -30,6 +30,7 @@ import time
 from pathlib import Path
 
 from .options import RenderOptions
+from .records import HIT_RECORD
 
 ROOT = Path(__file__).resolve().parents[1]
 # The project's teapot: next to the package in a checkout (editable install), else in the working folder.
@@ -171,9 +172,9 @@ def _iqr(xs):
 
 
 def frame_buffer_bytes(width, height, defines):
-    """Device frame buffers of one render: 8 B z-buffer key + 16 B leaf record + 16 B RGBA +
-    4 B depth per sample, + 12 B per AOV written (normal; patch and uv)."""
-    per = 8 + 16 + 16 + 4 + 12 * (bool(defines.get("AOV_NORMAL")) + bool(defines.get("AOV_UV")))
+    """Device frame buffers of one render: 8 B z-buffer key + 32 B hit record + 12 B colour +
+    4 B alpha + 4 B depth per sample, + 12 B per AOV written (normal; patch and uv)."""
+    per = 8 + HIT_RECORD.itemsize + 12 + 4 + 4 + 12 * (bool(defines.get("AOV_NORMAL")) + bool(defines.get("AOV_UV")))
     return width * height * per
 
 

@@ -181,11 +181,15 @@ def launch(queue, kernel, global_size, local_size, *args):
 _scratch = {}
 
 
+KEEP_BUFFER_BYTES = 2**30  # render() frees the kept buffers when they exceed this in all
+
+
 def scratch_buffer(ctx, role, nbytes):
     """A read-write device buffer of at least nbytes for one role in a render (the z-buffer, the
     worklist pool, an output plane), kept for the next render on the same context and thread: a
     batch of frames allocates its buffers, and the OS clears their pages, once rather than per
-    frame (at 1024x1024 that was about 10% of the frame on PoCL). release_buffers() frees them."""
+    frame (at 1024x1024 that was about 10% of the frame on PoCL). release_buffers() frees them;
+    render() does so after a frame whose buffers exceed KEEP_BUFFER_BYTES (4096x4096 and up)."""
     key = (ctx.int_ptr, threading.get_ident(), role)
     buf = _scratch.get(key)
     if buf is None or buf.size < nbytes:
@@ -194,9 +198,11 @@ def scratch_buffer(ctx, role, nbytes):
     return buf
 
 
-def release_buffers():
-    """Free the device buffers kept between renders (scratch_buffer)."""
-    _scratch.clear()
+def release_buffers(keep_bytes=0):
+    """Free the device buffers kept between renders (scratch_buffer), unless they take at most
+    keep_bytes in all."""
+    if sum(buf.size for buf in _scratch.values()) > keep_bytes:
+        _scratch.clear()
 
 
 def check_layout(ctx, queue):

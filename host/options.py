@@ -21,7 +21,7 @@ class RenderOptions:
                                     "'patchcl devices'), or a piece of the platform or device name; "
                                     "default: PYOPENCL_CTX if set, else PoCL's CPU device", type=str)
     aovs: tuple = _opt((), "extra outputs, comma-separated: normal (N.x N.y N.z), uv (patch u v)")
-    leaf_size: float = _opt(8.0, "leaf test: subdivide until a subpatch's screen bound is at most this many "
+    leaf_size: float = _opt(16.0, "leaf test: subdivide until a subpatch's screen bound is at most this many "
                                  "samples wide (1 = Catmull's test: a bound holding one sample is a leaf "
                                  "too); a leaf writes every sample its bound holds", type=float)
     refine: bool = _opt(True, "Newton refinement at each leaf: solve for the (u, v) that projects exactly "

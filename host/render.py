@@ -173,6 +173,7 @@ def render(scene, options=None):
     images, shade_events = shade(queue, programs["shade"], defines, zbuf_g, zrec_g, world_g,
                                  pieces, scene, view)
     total_ms = host_ms + 1e3 * (time.perf_counter() - t0)
+    devmod.release_buffers(devmod.KEEP_BUFFER_BYTES)
 
     stage_ms, launches = {}, {}
     for stage, ev in events + sub.events + shade_events:

@@ -25,7 +25,7 @@ from patchcl import metrics, truth
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENES = [ROOT / "scenes" / f"{name}.json" for name in ("teapot", "teacup", "teaspoon")]
-LEAF_SIZES = (8.0, 4.0, 2.0, 1.0, 0.5, 0.25)
+LEAF_SIZES = (16.0, 8.0, 4.0, 2.0, 1.0, 0.5, 0.25)
 # (column, what it is): the errors plotted, smaller is better
 PLOTTED = [("geometric_p99_px", "geometric error p99 (px)"), ("depth_rel_p99", "depth relative error p99"),
            ("coverage_mismatch", "coverage mismatches (samples)"), ("normal_p99_deg", "normal error p99 (deg)")]

@@ -8,7 +8,7 @@ Cases (8x8 to 24x24 pixels; the worklist budget is 1 MiB unless said, see BUDGET
   teapot-256         the same with the default 256 MiB budget (slow under Oclgrind: not in the default set)
   two-pass           the teapot, zbuffer two-pass, aov uv
   atomic64           the teapot, zbuffer atomic64 (fails where the device lacks 64-bit atomics)
-  chunked            the teapot, 24x24, budget_mib 0.4 (tens of chunks); chunked-2p: two-pass
+  chunked            the teapot, 24x24, budget_mib 0.7 (tens of chunks); chunked-2p: two-pass
   teapot-group, chunked-group, refine-group: those cases with GROUP_COMPACT on (as on GPUs)
   lights             the teapot with a point light added (specular as in the file), one-sided
   generic            the teapot, specialise off (every feature compiled in), work-group size 32
@@ -83,8 +83,8 @@ def cases():
         "teapot-256": (teapot, dict(width=16, height=16, aovs=("normal", "uv"), budget_mib=256.0)),
         "two-pass": (teapot, dict(width=16, height=16, aovs=("uv",), zbuffer="two-pass")),
         "atomic64": (teapot, dict(width=16, height=16, zbuffer="atomic64")),
-        "chunked": (teapot, dict(width=24, height=24, aovs=("uv",), budget_mib=0.4)),
-        "chunked-2p": (teapot, dict(width=24, height=24, aovs=("uv",), budget_mib=0.4, zbuffer="two-pass")),
+        "chunked": (teapot, dict(width=24, height=24, aovs=("uv",), budget_mib=0.7)),
+        "chunked-2p": (teapot, dict(width=24, height=24, aovs=("uv",), budget_mib=0.7, zbuffer="two-pass")),
         "lights": (lights_scene, dict(width=16, height=16, two_sided=False)),
         "generic": (teapot, dict(width=16, height=16, specialise=False, work_group_size=32)),
         "leaf": (teapot, dict(width=16, height=16, aovs=("uv",), leaf_size=2.5)),
