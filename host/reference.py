@@ -104,7 +104,7 @@ def net_folds(X, Y, W):
 
 
 FOLD_FLAT = 1e-5  # bound_split.cl: a net triangle flat to rounding has no side
-EDGE_TOL = 1e-4  # bound_split.cl: a root this far (of the leaf) outside its rectangle is still its own
+EDGE_TOL = 1e-5  # bound_split.cl: a root this far (of the leaf) outside its rectangle is still its own
 REFINE_STOP = REFINE_TOL / 64  # bound_split.cl: a residual this small (samples) needs no more steps
 # bound_split.cl: write_leaf's 8 starts for a sample of a folding leaf (the first is linear_start's)
 FOLD_STARTS = np.array([[0.0, 0.5, 0.1, 0.9, 0.1, 0.9, 0.5, 0.5], [0.0, 0.5, 0.1, 0.1, 0.9, 0.9, 0.1, 0.9]])

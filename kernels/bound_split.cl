@@ -256,7 +256,7 @@ inline int classify(__global const clip_patch* patch, work_item it, uint ws, uin
 
 #define REFINE_ITERATIONS 12
 #define REFINE_STOP (REFINE_TOL / 64.0f)  /* a residual this small (samples) needs no more steps */
-#define EDGE_TOL 1e-4f  /* a root this far (of the leaf) outside the leaf's rectangle is still its own,
+#define EDGE_TOL 1e-5f  /* a root this far (of the leaf) outside the leaf's rectangle is still its own,
                            clamped onto it; one farther out belongs to the neighbouring leaf (or
                            patch), whose bound holds the sample too and finds it there */
 
