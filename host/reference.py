@@ -113,8 +113,8 @@ FOLD_STARTS = np.array([[0.0, 0.5, 0.1, 0.9, 0.1, 0.9, 0.5, 0.5], [0.0, 0.5, 0.1
 def refine_samples(X, Y, W, sx, sy, near, folds=None, iterations=12):
     """Newton on the leaf nets (X, Y, W: (N, 16)) for the (s, t) projecting onto samples (sx, sy)
     (bound_split.cl: linear_start, refine8): from the net linearised at the centre, stopping on a
-    residual below REFINE_STOP, after a step below 1e-4, or from the third point on outside the
-    rectangle by a quarter. Where folds (N,) is set, 8 starts and the nearest hit (write_leaf).
+    residual below REFINE_STOP, after a step below 1e-4, or from the fourth point on outside the
+    rectangle by 3/4 of it. Where folds (N,) is set, 8 starts and the nearest hit (write_leaf).
     Returns (hit, s, t, depth, residual in samples); s, t clamped onto the leaf."""
     F, G = X - sx[:, None] * W, Y - sy[:, None] * W
     half = np.full(len(X), 0.5)
@@ -138,8 +138,8 @@ def refine_samples(X, Y, W, sx, sy, near, folds=None, iterations=12):
             with np.errstate(divide="ignore", invalid="ignore"):
                 e2 = f * f + g * g
             live &= ~last & (e2 > REFINE_STOP**2 * w * w)
-            if n >= 2:
-                live &= np.maximum(np.abs(a - 0.5), np.abs(b - 0.5)) < 0.75 + EDGE_TOL
+            if n >= 3:
+                live &= np.maximum(np.abs(a - 0.5), np.abs(b - 0.5)) < 1.25
             if n == iterations or not live.any():
                 break
             det = fs * gt - ft * gs

@@ -141,8 +141,9 @@ inline float net_scale(const float X[16], const float Y[16], const float W[16])
 
 /* Whether the projected control net turns over: its triangles (two per cell of the net) have both
    orientations on screen, the sign of det[p, q - p, r - p] in raster-homogeneous (X, Y, W) where
-   W > 0, on the net scaled by k2 (net_scale). A subpatch with a silhouette (a fold of its image) always does; where none does the image
-   is one sheet, so Newton from the centre finds the only surface point behind each sample. */
+   W > 0, on the net scaled by k2 (net_scale). A subpatch with a silhouette (a fold of its image)
+   always does; where none does the image is one sheet, so Newton finds the only surface point
+   behind each sample. */
 #define FOLD_FLAT 1e-5f  /* |det| below this fraction of the product of the edge lengths: flat */
 
 inline int net_folds(const float X[16], const float Y[16], const float W[16], float k2)
@@ -264,10 +265,10 @@ inline int classify(__global const clip_patch* patch, work_item it, uint ws, uin
    once (sx, sy: one lane each, so that the arithmetic is SIMD even where the compiler does not
    vectorise across work-items): the zeros of F = X - sx W, G = Y - sy W, bicubic in the leaf's own
    control points, from the start (a, b) of each lane (linear_start: one Newton step from the
-   centre, from values the leaf computes once; or several starts for one sample). Each iteration evaluates
-   F, G, W at the lane's point; a lane stops with a residual below REFINE_STOP, after a step below
+   centre, from values the leaf computes once; or several starts for one sample). Each iteration
+   evaluates F, G, W at the lane's point; a lane stops with a residual below REFINE_STOP, after a step below
    1e-4 of the leaf (the next one would be below float32 rounding), where the Jacobian vanishes,
-   or from its third point on, a quarter of the leaf beyond the rectangle that counts (a miss).
+   or from its fourth point on, 3/4 of the leaf outside its rectangle (a miss).
    Sets s, t, the depth W(s, t) and the residual in samples at the last point evaluated; returns
    the lanes (-1) that converged onto the part of the patch in front of the near plane. */
 typedef float8 lanes;
@@ -337,10 +338,11 @@ inline lane_mask refine8(const float X[16], const float Y[16], const float W[16]
         w = select(w, value8(W, Bs, Bt), live);
         e2 = select(e2, f * f + g * g, live);
         live &= ~last & isgreater(e2, (REFINE_STOP * REFINE_STOP) * (w * w));
-        /* From the third point on, a lane far outside the rectangle that counts has missed the
-           surface (on the teapot no hit strays more than 0.05 of the leaf beyond it by then). */
-        if (n >= 2)
-            live &= isless(fmax(fabs(a - 0.5f), fabs(b - 0.5f)), (lanes)(0.75f + EDGE_TOL));
+        /* From the fourth point on, a lane 3/4 of the leaf outside its rectangle has missed the
+           surface (float64 on the teapot's leaves at 512x512 and 1024x1024: hits stray up to
+           0.22 outside at the third point and, once, 0.62 at the fifth; none is lost). */
+        if (n >= 3)
+            live &= isless(fmax(fabs(a - 0.5f), fabs(b - 0.5f)), (lanes)1.25f);
         if (n == REFINE_ITERATIONS || !any(live)) break;
         det = fs * gt - ft * gs;
         live &= isgreater(fabs(det), (lanes)0.0f);
@@ -435,12 +437,11 @@ inline uint write_leaf(const float X[16], const float Y[16], const float W[16], 
         int8 col = k % box.ni, row = k / box.ni;
         lanes sx = convert_float8(col), sy = convert_float8(row);
         lanes a, b, s, t, depth, err;
-        if (box.folds) {
-            linear_start(Xc, Yc, Wc, sx, sy, &a, &b);
-            a = select((lanes)(0.0f, 0.5f, 0.1f, 0.9f, 0.1f, 0.9f, 0.5f, 0.5f), a, (lane_mask)(-1, 0, 0, 0, 0, 0, 0, 0));
-            b = select((lanes)(0.0f, 0.5f, 0.1f, 0.1f, 0.9f, 0.9f, 0.1f, 0.9f), b, (lane_mask)(-1, 0, 0, 0, 0, 0, 0, 0));
-        } else {
-            linear_start(Xc, Yc, Wc, sx, sy, &a, &b);
+        linear_start(Xc, Yc, Wc, sx, sy, &a, &b);
+        if (box.folds) {  /* lane 0 keeps the linear start, the others spread over the leaf */
+            lane_mask first = (lane_mask)(-1, 0, 0, 0, 0, 0, 0, 0);
+            a = select((lanes)(0.0f, 0.5f, 0.1f, 0.9f, 0.1f, 0.9f, 0.5f, 0.5f), a, first);
+            b = select((lanes)(0.0f, 0.5f, 0.1f, 0.1f, 0.9f, 0.9f, 0.1f, 0.9f), b, first);
         }
         lane_mask hit = refine8(Xs, Ys, Ws, a, b, sx, sy, k2 * near, &s, &t, &depth, &err);
         depth /= k2;
