@@ -136,7 +136,9 @@ def program_source(name):
 
 
 class Kernels:
-    """The kernels of one built program, each retrieved once (a retrieval costs a new cl.Kernel)."""
+    """The kernels of one built program, each retrieved once per thread (a retrieval costs a new
+    cl.Kernel; the host sets a kernel's arguments once per frame, so threads rendering at the same
+    time must not share one)."""
 
     def __init__(self, program):
         self.program = program
@@ -145,9 +147,10 @@ class Kernels:
     def __getattr__(self, name):
         if name.startswith("_"):
             raise AttributeError(name)
-        k = self._kernels.get(name)
+        key = (name, threading.get_ident())
+        k = self._kernels.get(key)
         if k is None:
-            k = self._kernels[name] = cl.Kernel(self.program, name)
+            k = self._kernels[key] = cl.Kernel(self.program, name)
         return k
 
 
@@ -178,10 +181,8 @@ def launch(queue, kernel, global_size, local_size, *args):
     return cl.enqueue_nd_range_kernel(queue, kernel, global_size, local_size)
 
 
-_scratch = {}
-
-
 KEEP_BUFFER_BYTES = 2**30  # render() frees the kept buffers when they exceed this in all
+_scratch = {}
 
 
 def scratch_buffer(ctx, role, nbytes):

@@ -11,9 +11,9 @@ import numpy as np
 
 from .camera import make_view
 from .device import REFINE_TOL, STALL_LEVEL
-from .subdivide import root_items, root_level
 from .patches import clip_xyw, front_bound, make_pieces
 from .records import STAT_NAMES, item_hash
+from .subdivide import root_items, root_level
 
 
 def restriction_matrices(a, b):

@@ -85,7 +85,7 @@ def root_items(n_patches, level):
 
 def schedule(budget_bytes, max_alloc, n_patches, max_level, slots_per_item=1):
     """(pool capacity, chunk size K) for a budget: 16 bytes per pool item plus slots_per_item
-    16-byte leaf slots per chunk item; the pool at most what one device allocation and a uint
+    leaf slots (records.LEAF_SLOT, 32 bytes) per chunk item; the pool at most what one device allocation and a uint
     index hold."""
     depth = 2 * max_level + 4
     slot_bytes = slots_per_item * LEAF_SLOT.itemsize
