@@ -103,6 +103,16 @@ def net_folds(X, Y, W):
     return (d > e).any(1) & (d < -e).any(1)
 
 
+def net_pinched(x, y, size):
+    """Whether one of each projected net's (N, 16) boundary curves spans at most PINCH of the
+    bound's size (bound_split.cl: net_pinched)."""
+    P = np.stack([x, y], -1).reshape(-1, 4, 4, 2)
+    edges = np.stack([P[:, 0], P[:, 3], P[:, :, 0], P[:, :, 3]], 1)          # (N, 4 curves, 4, 2)
+    extent = np.abs(edges[:, :, 1:] - edges[:, :, :1]).sum(-1).max(-1)     # (N, 4)
+    return (extent <= PINCH * size[:, None]).any(1)
+
+
+PINCH = 1.0 / 64  # bound_split.cl: a boundary curve this short against the bound is pinched
 FOLD_FLAT = 1e-5  # bound_split.cl: a net triangle flat to rounding has no side
 EDGE_TOL = 1e-5  # bound_split.cl: a root this far (of the leaf) outside its rectangle is still its own
 REFINE_STOP = REFINE_TOL / 64  # bound_split.cl: a residual this small (samples) needs no more steps
@@ -211,7 +221,10 @@ def subdivide(scene, width, height, max_level=30, max_eye_splits=48, leaf_size=N
         size = np.maximum(xmax - xmin, ymax - ymin)
         small = size <= leaf_size
         one = (ni == 1) & (nj == 1) & (xmin > -0.5) & (xmax < width + 0.5) & (ymin > -0.5) & (ymax < height + 0.5)
-        folds = net_folds(X, Y, W) if refine else np.zeros(len(X), dtype=bool)
+        folds = np.zeros(len(X), dtype=bool)
+        if refine:
+            with np.errstate(invalid="ignore"):
+                folds = net_folds(X, Y, W) | (~straddle & net_pinched(x, y, size))
         leaf = todo & (small | ((leaf_size >= 1) & one)) & ((size <= 1) | ~folds)
         cls[leaf] = 0
         todo &= ~leaf

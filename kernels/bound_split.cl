@@ -167,6 +167,28 @@ inline int net_folds(const float X[16], const float Y[16], const float W[16], fl
     return pos && neg;
 }
 
+/* Whether one of the net's four boundary curves is pinched: its control points' screen extent at
+   most PINCH of the bound's size (x, y: the projected net). A collapsed edge (a pole: the teapot's
+   lid and bottom) is the limit; near it the map from (s, t) to the screen is singular, so Newton
+   from the centre's linearisation can miss samples the leaf does hold. Such a leaf is treated as a
+   folding one: split to one sample, where 8 starts are tried. */
+#define PINCH (1.0f / 64.0f)
+
+inline int net_pinched(const float x[16], const float y[16], float size)
+{
+    const int first[4] = {0, 12, 0, 3}, step[4] = {1, 1, 4, 4};  /* rows u = 0, 1; columns v = 0, 1 */
+    for (int e = 0; e < 4; ++e) {
+        int k0 = first[e];
+        float extent = 0.0f;
+        for (int m = 1; m < 4; ++m) {
+            int k = k0 + m * step[e];
+            extent = fmax(extent, fabs(x[k] - x[k0]) + fabs(y[k] - y[k0]));
+        }
+        if (extent <= PINCH * size) return 1;
+    }
+    return 0;
+}
+
 /* The samples a leaf's bound holds: columns [i0, i0 + ni), rows [j0, j0 + nj); folds: REFINE, the
    leaf (at most one sample wide) has a fold, so a sample may have two surface points in it; k2:
    REFINE, the leaf's net_scale. */
@@ -230,7 +252,7 @@ inline int classify(__global const clip_patch* patch, work_item it, uint ws, uin
     if (leaf) {
 #if REFINE
         box->k2 = net_scale(X, Y, W);
-        box->folds = net_folds(X, Y, W, box->k2);
+        box->folds = net_folds(X, Y, W, box->k2) || (!straddles && net_pinched(x, y, size));
         if (size <= 1.0f || !box->folds)
             return CLS_LEAF;
 #else

@@ -270,6 +270,18 @@ def test_pole_normals_are_finite_and_the_analytic_limit(mode, name):
     assert np.all(dev_angle <= f64_angle + 1e-3)
 
 
+@pytest.mark.parametrize("name", ["pole_lid.json", "pole_bottom.json"])
+def test_leaves_at_a_pole_miss_no_sample(name):
+    """Each sample of each sheet of surface is written once, whatever the leaf size: the default
+    leaves (16 samples) write as many samples as leaves of 4, up to one tie on a seam. Near a
+    collapsed edge the map from a leaf's (s, t) to the screen is singular, and Newton from the
+    centre's linearisation missed 2 samples of the far sheet at the bottom pole until such
+    ('pinched') leaves were split to one sample and given 8 starts, as folding ones are."""
+    scene = _load(name)
+    written = [_render(scene, leaf_size=t, aovs=())[0].stats.samples_written for t in (16.0, 4.0)]
+    assert abs(written[0] - written[1]) <= 1, written
+
+
 def test_reference_covers_samples_on_seams():
     """The dome (65x65) puts sample row and column 32 exactly on the seams between its four
     patches. With refinement, the device, the float64 reference and the exact ray cast all cover
