@@ -58,8 +58,16 @@ def shade(queue, program, defines, zbuf_g, zrec_g, world_g, pieces, scene, view)
         outputs["normal"] = (3,)
     if defines["AOV_UV"]:
         outputs["patch_uv"] = (3,)
-    buffers = {name: scratch_buffer(ctx, name, 4 * n * int(np.prod(shape, dtype=int)))
-               for name, shape in outputs.items()}
+    # On a device sharing the host's memory (PoCL) the kernel writes straight into the result arrays
+    # (CL_MEM_USE_HOST_PTR over page-aligned arrays; mapping them for reading copies nothing):
+    # 20 MB of copying at 1024x1024 saved. Elsewhere the planes are device buffers read back.
+    zero_copy = _host_unified(queue.device)
+    result = {name: _page_aligned((h, w) + shape) if zero_copy else np.empty((h, w) + shape, np.float32)
+              for name, shape in outputs.items()}
+    if zero_copy:
+        buffers = {name: cl.Buffer(ctx, mf.WRITE_ONLY | mf.USE_HOST_PTR, hostbuf=a) for name, a in result.items()}
+    else:
+        buffers = {name: scratch_buffer(ctx, name, a.nbytes) for name, a in result.items()}
     axes = [np.append(row, 0.0).astype(np.float32) for row in view.camera_from_world[:3, :3]]
     kmax = kernel_work_group_limit(program.shade, queue.device)
     lx = min(16, kmax)
@@ -69,9 +77,33 @@ def shade(queue, program, defines, zbuf_g, zrec_g, world_g, pieces, scene, view)
         np.int32(sum(l.kind == "distant" for l in scene.lights)),
         np.int32(sum(l.kind == "point" for l in scene.lights)), ambient, background, np.uint32(w), np.uint32(h),
         np.float32(view.focal_px), *axes, *buffers.values())))
-    result = {}
-    for name, shape in outputs.items():
-        result[name] = np.empty((h, w) + shape, dtype=np.float32)
-        events.append(("readback", cl.enqueue_copy(queue, result[name], buffers[name], is_blocking=False)))
+    maps = []
+    for name, a in result.items():
+        if zero_copy:
+            mapped, ev = cl.enqueue_map_buffer(queue, buffers[name], cl.map_flags.READ, 0, a.shape, a.dtype)
+            maps.append(mapped)
+        else:
+            ev = cl.enqueue_copy(queue, a, buffers[name], is_blocking=False)
+        events.append(("readback", ev))
     queue.finish()
+    for mapped in maps:
+        mapped.base.release(queue)
     return result, events
+
+
+PAGE = 4096
+
+
+def _host_unified(dev):
+    try:
+        return bool(dev.host_unified_memory)   # deprecated since OpenCL 2.0; absent on some runtimes
+    except cl.Error:
+        return False
+
+
+def _page_aligned(shape):
+    """An empty float32 array of `shape` whose data starts on a page boundary."""
+    nbytes = 4 * int(np.prod(shape, dtype=np.int64))
+    raw = np.empty(nbytes + PAGE, dtype=np.uint8)
+    start = -raw.ctypes.data % PAGE
+    return raw[start:start + nbytes].view(np.float32).reshape(shape)
