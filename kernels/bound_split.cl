@@ -415,10 +415,11 @@ inline void world_normal8(const float du[3][12], const float dv[3][12], lanes u,
     for (int c = 0; c < 3; ++c) n[c] *= k;
 }
 
-/* Write a leaf's samples into the z-buffer and its slots; returns the samples written. */
-inline uint write_leaf(const float X[16], const float Y[16], const float W[16], sample_box box,
+/* Write a leaf's samples into the z-buffer, and into its slots those not already behind a nearer
+   key; counts the samples written and rejected. */
+inline void write_leaf(const float X[16], const float Y[16], const float W[16], sample_box box,
                        work_item it, __global const world_patch* world, uint ws, float near, __global ulong* zbuf,
-                       __global leaf_slot* slots, uint* rejected, float* max_err)
+                       __global leaf_slot* slots, uint* written, uint* rejected, float* max_err)
 {
     uint payload = item_hash(it.patch, it.u0, it.v0, it.levels);
     uint lu = LEVEL_U(it.levels), lv = LEVEL_V(it.levels);
@@ -499,8 +500,9 @@ inline uint write_leaf(const float X[16], const float Y[16], const float W[16], 
             }
             leaf_slot slot = {I[l], as_uint(D[l]), S[l], T[l], {NX[l], NY[l], NZ[l]}, 0u};
             *max_err = fmax(*max_err, E[l]);
-            zbuffer_write(zbuf, slot.sample, slot.depth_bits, payload);
-            slots[n++] = slot;
+            ++*written;
+            if (zbuffer_write(zbuf, slot.sample, slot.depth_bits, payload))
+                slots[n++] = slot;
         }
     }
 #else
@@ -515,13 +517,13 @@ inline uint write_leaf(const float X[16], const float Y[16], const float W[16], 
         float sx = (float)i + 0.5f, sy = (float)j + 0.5f;
         leaf_slot slot = {j * ws + i, depth_bits, 0.5f, 0.5f, {0.0f, 0.0f, 0.0f}, 0u};
         *max_err = fmax(*max_err, wc > near ? hypot(xc - sx, yc - sy) : INFINITY);
-        zbuffer_write(zbuf, slot.sample, slot.depth_bits, payload);
-        slots[n++] = slot;
+        ++*written;
+        if (zbuffer_write(zbuf, slot.sample, slot.depth_bits, payload))
+            slots[n++] = slot;
     }
 #endif
     if (n < LEAF_SAMPLES)
         slots[n].sample = NO_SAMPLE;
-    return n;
 }
 
 __kernel void bound_split(
@@ -550,9 +552,9 @@ __kernel void bound_split(
     int cls = classify(patches + it.patch, it, ws, hs, near, X, Y, W, &box, &along_u);
     __global leaf_slot* mine = slots + (size_t)LEAF_SAMPLES * i;
     if (cls == CLS_LEAF) {
-        uint rejected = 0u;
+        uint n = 0u, rejected = 0u;
         float max_err = 0.0f;
-        uint n = write_leaf(X, Y, W, box, it, world + it.patch, ws, near, zbuf, mine, &rejected, &max_err);
+        write_leaf(X, Y, W, box, it, world + it.patch, ws, near, zbuf, mine, &n, &rejected, &max_err);
         if (n) atomic_add(stats + STAT_SAMPLES, n);
         if (rejected) atomic_add(stats + STAT_REJECTED, rejected);
         if (n) atomic_max(stats + STAT_MAX_ERROR, as_uint(max_err));
@@ -596,9 +598,9 @@ __kernel void bound_split(
         cls = classify(patches + it.patch, it, ws, hs, near, X, Y, W, &box, &along_u);
         __global leaf_slot* mine = slots + (size_t)LEAF_SAMPLES * i;
         if (cls == CLS_LEAF) {
-            uint rejected = 0u;
+            uint n = 0u, rejected = 0u;
             float max_err = 0.0f;
-            uint n = write_leaf(X, Y, W, box, it, world + it.patch, ws, near, zbuf, mine, &rejected, &max_err);
+            write_leaf(X, Y, W, box, it, world + it.patch, ws, near, zbuf, mine, &n, &rejected, &max_err);
             if (n) atomic_add(&lstats[STAT_SAMPLES], n);
             if (rejected) atomic_add(&lstats[STAT_REJECTED], rejected);
             if (n) atomic_max(&lstats[STAT_MAX_ERROR], as_uint(max_err));

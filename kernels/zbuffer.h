@@ -25,15 +25,19 @@ inline ulong zkey(uint depth_bits, uint payload)
     return ((ulong)depth_bits << 32) | (ulong)payload;
 }
 
-inline void zbuffer_write(__global ulong* zbuf, uint s, uint depth_bits, uint payload)
+/* Returns 0 where the sample already held a nearer key: the writer cannot be its winner (keys only
+   decrease), so it keeps no slot for commit. */
+inline int zbuffer_write(__global ulong* zbuf, uint s, uint depth_bits, uint payload)
 {
 #if ZBUF_ATOMIC64
-    atom_min(zbuf + s, zkey(depth_bits, payload));
+    ulong key = zkey(depth_bits, payload);
+    return atom_min(zbuf + s, key) >= key;
 #else
     __global uint* words = (__global uint*)zbuf;
     uint old = atomic_min(words + 2 * s + 1, depth_bits);
     if (old > depth_bits)
         atomic_xchg(words + 2 * s, 0xffffffffu);
+    return old >= depth_bits;  /* an equal depth: payload_min decides */
 #endif
 }
 
