@@ -51,6 +51,8 @@ class RenderStats:
     covered_pixels: int
     samples_written: int                  # leaf samples written into the z-buffer (overdraw included)
     samples_rejected: int                 # refine: samples in a leaf's bound its surface misses
+    samples_occluded: int                 # refine: samples in a leaf's bound behind nearer keys, not solved
+    leaf_sorts: int                       # times the leaf list was sorted front to back and written
     error_bound_px: float                 # guaranteed sample-to-surface distance (device.error_bound)
     max_error_px: float                   # the largest such distance measured over written samples
 
@@ -74,6 +76,7 @@ class RenderStats:
         c = self.counts
         lines += [f"leaves       {c['leaves']}, {self.samples_written} samples written"
                   + (f", {self.samples_rejected} rejected by refinement" if self.samples_rejected else "")
+                  + (f", {self.samples_occluded} skipped behind nearer surfaces" if self.samples_occluded else "")
                   + f", {self.covered_pixels} pixels covered",
                   f"error        written sample to its surface point: at most {self.error_bound_px:.3g} px "
                   f"by the settings, {self.max_error_px:.3g} px measured",
@@ -83,7 +86,8 @@ class RenderStats:
                   f"discarded    {c['depth_limit']} at the depth limit, {c['precision_limit']} at float32 "
                   f"precision, {c['eye_discards']} at the eye-split limit",
                   f"worklist     peak {self.peak_worklist_bytes / 2**20:.3g} MiB of "
-                  f"{self.budget_bytes / 2**20:.4g} MiB budget, {self.chunks} chunks"]
+                  f"{self.budget_bytes / 2**20:.4g} MiB budget, {self.chunks} chunks, leaf list sorted "
+                  f"{self.leaf_sorts} times"]
         return "\n".join(lines)
 
 
@@ -187,6 +191,7 @@ def render(scene, options=None):
         counts=sub.counts, root_level=sub.root_level, chunks=sub.chunks, peak_worklist_bytes=sub.peak_bytes,
         budget_bytes=sub.bytes_budget, covered_pixels=int(np.count_nonzero(images["alpha"])),
         samples_written=sub.samples_written, samples_rejected=sub.samples_rejected,
+        samples_occluded=sub.samples_occluded, leaf_sorts=sub.leaf_sorts,
         error_bound_px=devmod.error_bound(options), max_error_px=sub.max_error_samples)
     c = sub.counts
     if c["depth_limit"] + c["precision_limit"] + c["eye_discards"]:

@@ -6,8 +6,13 @@ K items from its end, then moves the children (at most 2K) down over the consume
 items stay contiguous; the children are processed before the rest of their level (depth first
 over chunks). Each level in flight keeps at most K unprocessed items, and there are at most
 2 * max_level levels, so with K = (capacity - roots) / (2 * max_level + 4) the pool never runs out,
-whatever the image size, and no work is ever dropped. One counter (children appended) is read per
-chunk; arguments that stay for the frame are set once.
+whatever the image size, and no work is ever dropped. Two counters (children appended, leaves
+listed) are read per chunk; arguments that stay for the frame are set once.
+
+Leaves go to a list of LEAF_LIST_CHUNKS * K items. When the next chunk could overflow it, and at the
+end, the host sorts the list by each leaf's least control-point depth (nearest first) and
+write_leaves runs over it in chunks of at most K leaves, each followed by commit: hidden leaves then
+find their samples covered and skip Newton (early z).
 """
 from dataclasses import dataclass, field
 import math
@@ -23,6 +28,9 @@ from .records import EXTRA_STATS, LEAF_SLOT, STAT_NAMES, WORK_ITEM
 PROGRESS_SECONDS = 0.5  # --progress prints at most this often
 MIN_BUDGET_ITEMS = 4096  # the smallest pool worth launching kernels for
 POOL_MEMORY_FRACTION = 0.4  # of the device's global memory at most (the frame buffers take up to 0.5)
+LEAF_LIST_CHUNKS = 4  # the leaf list holds this many chunks' worth of leaves between sorts
+LEAF_CHUNK = 8192  # write_leaves takes at most this many leaves a launch (their slots: 76 MB at t = 16)
+LEAF_BYTES = WORK_ITEM.itemsize + 4  # a listed leaf and its sort key
 
 
 class RenderError(RuntimeError):
@@ -40,6 +48,8 @@ class SubdivisionStats:
     counts: dict = field(default_factory=dict)            # STAT_NAMES -> count
     samples_written: int = 0                              # leaf samples written into the z-buffer
     samples_rejected: int = 0                             # refine: samples a leaf's surface misses
+    samples_occluded: int = 0                             # refine: samples skipped behind nearer keys
+    leaf_sorts: int = 0                                   # times the leaf list was sorted and written
     max_error_samples: float = 0.0                        # largest sample-to-surface-point distance
     chunks: int = 0
     root_level: int = 0                                   # each patch started as 4^root_level subpatches
@@ -83,16 +93,22 @@ def root_items(n_patches, level):
     return roots
 
 
+def chunk_item_bytes(slots_per_item):
+    """Bytes per chunk item beside the pool: its leaf slots (records.LEAF_SLOT, 32 bytes each) and
+    LEAF_LIST_CHUNKS places in the leaf list."""
+    return slots_per_item * LEAF_SLOT.itemsize + LEAF_LIST_CHUNKS * LEAF_BYTES
+
+
 def schedule(budget_bytes, max_alloc, n_patches, max_level, slots_per_item=1):
-    """(pool capacity, chunk size K) for a budget: 16 bytes per pool item plus slots_per_item
-    leaf slots (records.LEAF_SLOT, 32 bytes) per chunk item; the pool at most what one device allocation and a uint
-    index hold."""
+    """(pool capacity, chunk size K) for a budget: 16 bytes per pool item plus chunk_item_bytes per
+    chunk item; the pool, the slots and the leaf list each at most what one device allocation and a
+    uint index hold."""
     depth = 2 * max_level + 4
     slot_bytes = slots_per_item * LEAF_SLOT.itemsize
-    capacity = int(budget_bytes) * depth // (WORK_ITEM.itemsize * depth + slot_bytes)
+    capacity = int(budget_bytes) * depth // (WORK_ITEM.itemsize * depth + chunk_item_bytes(slots_per_item))
     capacity = min(capacity, max_alloc // WORK_ITEM.itemsize, 2**31)
     chunk = (capacity - n_patches) // depth
-    return capacity, min(chunk, max_alloc // slot_bytes)
+    return capacity, min(chunk, max_alloc // slot_bytes, max_alloc // (LEAF_LIST_CHUNKS * WORK_ITEM.itemsize))
 
 
 def subdivide(queue, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf_g, zrec_g, options):
@@ -113,7 +129,7 @@ def subdivide(queue, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf_g,
                                    options.max_level, slots_per_item)
     if capacity < MIN_BUDGET_ITEMS + n_roots or max_chunk < 1:
         depth = 2 * options.max_level + 4
-        need = (MIN_BUDGET_ITEMS + n_roots) * (WORK_ITEM.itemsize + slots_per_item * LEAF_SLOT.itemsize / depth)
+        need = (MIN_BUDGET_ITEMS + n_roots) * (WORK_ITEM.itemsize + chunk_item_bytes(slots_per_item) / depth)
         need_mib = math.ceil(need / 2**20 * 1000 + 1) / 1000
         if capped:
             raise BudgetError(f"{n_patches} pieces need a worklist of at least {need_mib:.3f} MiB, more than "
@@ -132,10 +148,13 @@ def subdivide(queue, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf_g,
     mf = cl.mem_flags
     pool_g = scratch_buffer(ctx, "pool", capacity * WORK_ITEM.itemsize)
     slot_bytes = slots_per_item * LEAF_SLOT.itemsize
-    slots_cap = max(1, min(max_chunk, 2 * n_roots, 2**16))  # grown as chunks grow, up to max_chunk
+    slots_cap = 1  # grown as leaf chunks need, up to LEAF_CHUNK
     slots_g = scratch_buffer(ctx, "slots", slots_cap * slot_bytes)
-    appended_g = cl.Buffer(ctx, mf.READ_WRITE, 4)  # children appended so far (bound_split.cl)
-    cl.enqueue_fill_buffer(queue, appended_g, np.uint32(0), 0, 4)
+    appended_g = cl.Buffer(ctx, mf.READ_WRITE, 8)  # children appended so far, leaves listed (bound_split.cl)
+    cl.enqueue_fill_buffer(queue, appended_g, np.uint32(0), 0, 8)
+    leaf_cap = LEAF_LIST_CHUNKS * max_chunk
+    leaves_g = scratch_buffer(ctx, "leaves", leaf_cap * WORK_ITEM.itemsize)
+    keys_g = scratch_buffer(ctx, "leaf_keys", leaf_cap * 4)
     n_stats = len(STAT_NAMES) + len(EXTRA_STATS)
     stats_g = cl.Buffer(ctx, mf.READ_WRITE, 4 * n_stats)
     cl.enqueue_fill_buffer(queue, stats_g, np.uint32(0), 0, 4 * n_stats)
@@ -144,21 +163,48 @@ def subdivide(queue, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf_g,
     stats.events.append(("upload", cl.enqueue_copy(queue, pool_g, roots)))
 
     bound_split = programs["bound_split"].bound_split
+    write_leaves = programs["bound_split"].write_leaves
     commit = programs["sample"].commit
     payload_min = None if programs["atomic64"] else programs["sample"].payload_min
     wg = options.work_group_size
     item = WORK_ITEM.itemsize
-    appended_np = np.zeros(1, dtype=np.uint32)
-    appended = 0
+    counters = np.zeros(2, dtype=np.uint32)
+    appended = listed = 0
     u32 = np.uint32
     # Arguments that stay for the frame are set once (clSetKernelArg costs about 12 us on PoCL).
     bound_split.set_args(clip_g, pool_g, u32(0), u32(0), u32(0), appended_g, u32(0), u32(capacity),
-                         slots_g, zbuf_g, stats_g, u32(ws), u32(hs), np.float32(near), world_g)
-    commit.set_args(pool_g, u32(0), u32(0), slots_g, zbuf_g, zrec_g)
+                         leaves_g, keys_g, stats_g, u32(ws), u32(hs), np.float32(near))
+    write_leaves.set_args(clip_g, leaves_g, u32(0), u32(0), slots_g, zbuf_g, stats_g, u32(ws), u32(hs),
+                          np.float32(near), world_g)
+    commit.set_args(leaves_g, u32(0), u32(0), slots_g, zbuf_g, zrec_g)
     if payload_min is not None:
-        payload_min.set_args(pool_g, u32(0), u32(0), slots_g, zbuf_g)
+        payload_min.set_args(leaves_g, u32(0), u32(0), slots_g, zbuf_g)
 
-    slots_changed = False
+    def write_listed(n):
+        """Sort the n listed leaves nearest first and write them, in chunks; empties the list."""
+        nonlocal slots_cap, slots_g
+        keys = np.empty(n, dtype=np.uint32)
+        items = np.empty(n, dtype=WORK_ITEM)
+        cl.enqueue_copy(queue, keys, keys_g)
+        cl.enqueue_copy(queue, items, leaves_g)
+        cl.enqueue_copy(queue, leaves_g, np.ascontiguousarray(items[np.argsort(keys, kind="stable")]))
+        cl.enqueue_fill_buffer(queue, appended_g, np.uint32(0), 4, 4)
+        stats.leaf_sorts += 1
+        step = min(max_chunk, LEAF_CHUNK)
+        for first in range(0, n, step):
+            k = min(step, n - first)
+            if k > slots_cap:
+                slots_cap = min(step, max(k, 2 * slots_cap))
+                slots_g = scratch_buffer(ctx, "slots", slots_cap * slot_bytes)
+                for kernel, arg in ((write_leaves, 4), (commit, 3)) + (((payload_min, 3),) if payload_min else ()):
+                    kernel.set_arg(arg, slots_g)
+            gsize = _round_up(k, wg)
+            for kernel, arg in ((write_leaves, 2), (payload_min, 1), (commit, 1)):
+                if kernel is not None:
+                    kernel.set_arg(arg, u32(first))
+                    kernel.set_arg(arg + 1, u32(k))
+                    stats.events.append((kernel.function_name, cl.enqueue_nd_range_kernel(queue, kernel, (gsize,), (wg,))))
+
     next_report = time.monotonic()
     segments = [(0, n_roots, 0)]  # (offset, count, level); the last one ends at the pool top
     while segments:
@@ -168,26 +214,16 @@ def subdivide(queue, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf_g,
         if top + 2 * k > capacity:
             raise RuntimeError(f"internal error: the chunk schedule overran the pool at level {level}")
         first = top - k
-        if k > slots_cap:
-            slots_cap = min(max_chunk, max(k, 2 * slots_cap))
-            slots_g = scratch_buffer(ctx, "slots", slots_cap * slot_bytes)
-            slots_changed = True
+        if listed + k > leaf_cap:
+            write_listed(listed)
+            listed = 0
         gsize = _round_up(k, wg)
         for arg, value in ((2, first), (3, k), (4, top), (6, appended)):
             bound_split.set_arg(arg, u32(value))
-        if slots_changed:
-            for kernel, arg in ((bound_split, 8), (commit, 3)) + (((payload_min, 3),) if payload_min else ()):
-                kernel.set_arg(arg, slots_g)
-            slots_changed = False
         stats.events.append(("bound_split", cl.enqueue_nd_range_kernel(queue, bound_split, (gsize,), (wg,))))
-        for kernel in (payload_min, commit):
-            if kernel is not None:
-                kernel.set_arg(1, u32(first))
-                kernel.set_arg(2, u32(k))
-                stats.events.append((kernel.function_name, cl.enqueue_nd_range_kernel(queue, kernel, (gsize,), (wg,))))
-        cl.enqueue_copy(queue, appended_np, appended_g)  # blocking: the one counter read per chunk
-        children = (int(appended_np[0]) - appended) % 2**32
-        appended = int(appended_np[0])
+        cl.enqueue_copy(queue, counters, appended_g)  # blocking: the one read per chunk
+        children = (int(counters[0]) - appended) % 2**32
+        appended, listed = int(counters[0]), int(counters[1])
         if top + children > capacity:
             raise RuntimeError(f"internal error: the pool overflowed at level {level}")
 
@@ -219,12 +255,15 @@ def subdivide(queue, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf_g,
         if children:
             segments.append((first, children, level + 1))
 
+    if listed:
+        write_listed(listed)
     counts = np.empty(n_stats, dtype=np.uint32)
     cl.enqueue_copy(queue, counts, stats_g)
     stats.counts = dict(zip(STAT_NAMES, (int(c) for c in counts)))
     extra = dict(zip(EXTRA_STATS, counts[len(STAT_NAMES):]))
     stats.samples_written = int(extra["samples_written"])
     stats.samples_rejected = int(extra["samples_rejected"])
+    stats.samples_occluded = int(extra["samples_occluded"])
     stats.max_error_samples = float(extra["max_error_bits"].view(np.float32))
-    stats.peak_bytes = stats.peak_items * item + slots_cap * slot_bytes
+    stats.peak_bytes = stats.peak_items * item + slots_cap * slot_bytes + leaf_cap * LEAF_BYTES
     return stats

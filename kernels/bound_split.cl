@@ -1,6 +1,8 @@
-/* Catmull's subdivision step (thesis chapters 2-4), one pass over a chunk of the worklist:
-   bound each subpatch, then cull it, make it a leaf that writes its sample into the z-buffer, or
-   split it in two and append the halves to the pool.
+/* Catmull's subdivision step (thesis chapters 2-4). bound_split, one pass over a chunk of the
+   worklist: bound each subpatch, then cull it, append it to the leaf list (a leaf), or split it in
+   two and append the halves to the pool. write_leaves, over the leaf list sorted front to back by
+   the host (the least depth of each leaf's control points): each leaf writes its samples into the
+   z-buffer, skipping those already behind a nearer key.
 
    Compile-time constants (host/device.py: kernel_defines):
      MAX_LEVEL       uint  most halvings of the parameter range in u and in v (u0, v0 fit 32 bits)
@@ -21,7 +23,7 @@
                            1 de Casteljau halvings along the rectangle's integer path, O(level);
                            2 Catmull's adds and shifts along the same path, O(level).
                            README "Numerical stability" gives the float32 error of each.
-     GROUP_COMPACT   0|1   1: counters and children are gathered in local memory and appended with one
+     GROUP_COMPACT   0|1   1: counters, leaves and children are gathered in local memory and appended with one
                            global atomic per work-group (GPUs, where many work-items would contend
                            for one counter); 0: one global atomic per work-item and no barriers
                            (CPUs, where barriers cost more than 2 cores contending: 15% of
@@ -416,10 +418,10 @@ inline void world_normal8(const float du[3][12], const float dv[3][12], lanes u,
 }
 
 /* Write a leaf's samples into the z-buffer, and into its slots those not already behind a nearer
-   key; counts the samples written and rejected. */
+   key; counts the samples written, rejected and (REFINE) occluded. */
 inline void write_leaf(const float X[16], const float Y[16], const float W[16], sample_box box,
                        work_item it, __global const world_patch* world, uint ws, float near, __global ulong* zbuf,
-                       __global leaf_slot* slots, uint* written, uint* rejected, float* max_err)
+                       __global leaf_slot* slots, uint* written, uint* rejected, uint* occluded, float* max_err)
 {
     uint payload = item_hash(it.patch, it.u0, it.v0, it.levels);
     uint lu = LEVEL_U(it.levels), lv = LEVEL_V(it.levels);
@@ -437,6 +439,12 @@ inline void write_leaf(const float X[16], const float Y[16], const float W[16], 
         Ys[k] = k2 * Y[k] - y0 * Ws[k];
     }
     float3 Xc = centre_partials(Xs), Yc = centre_partials(Ys), Wc = centre_partials(Ws);
+    /* No point of the leaf lies nearer than its control points' least depth, less rounding and the
+       EDGE_TOL overhang (the W net's slope is at most 3 (wmax - wmin)): a sample whose depth is below
+       `nearest` (float bits) already holds a nearer surface, and the leaf cannot win it. */
+    float wlo = W[0], whi = W[0];
+    for (int k = 1; k < 16; ++k) { wlo = fmin(wlo, W[k]); whi = fmax(whi, W[k]); }
+    uint nearest = as_uint(fmax(wlo - 1e-4f * (whi - wlo) - 1e-6f * fabs(wlo), 0.0f));
     /* The world patch's difference nets, for the normals. */
     float du[3][12], dv[3][12];
     for (int i = 0; i < 4; ++i)
@@ -458,6 +466,18 @@ inline void write_leaf(const float X[16], const float Y[16], const float W[16], 
         int k0 = box.folds ? q : 8 * q;
         int8 k = box.folds ? (int8)(q) : k0 + (int8)(0, 1, 2, 3, 4, 5, 6, 7);
         int8 col = k % box.ni, row = k / box.ni;
+        uint I[8];
+        vstore8(convert_uint8(box.j0 + row) * ws + convert_uint8(box.i0 + col), 0, I);
+        int lanes_used = box.folds ? 1 : min(8, count - k0);
+        /* Early z: a group whose samples all hold nearer keys needs no Newton. The leaves arrive
+           front to back, so most hidden ones find their samples covered. */
+        int open = 0;
+        for (int l = 0; l < lanes_used && !open; ++l)
+            open = zbuffer_depth_bits(zbuf, I[l]) >= nearest;
+        if (!open) {
+            *occluded += lanes_used;
+            continue;
+        }
         lanes sx = convert_float8(col), sy = convert_float8(row);
         lanes a, b, s, t, depth, err;
         linear_start(Xc, Yc, Wc, sx, sy, &a, &b);
@@ -477,9 +497,7 @@ inline void write_leaf(const float X[16], const float Y[16], const float W[16], 
         lanes nx = nw[0], ny = nw[1], nz = nw[2];
         float S[8], T[8], D[8], E[8], NX[8], NY[8], NZ[8];
         int H[8];
-        uint I[8];
         vstore8(s, 0, S); vstore8(t, 0, T); vstore8(depth, 0, D); vstore8(err, 0, E); vstore8(hit, 0, H);
-        vstore8(convert_uint8(box.j0 + row) * ws + convert_uint8(box.i0 + col), 0, I);
         vstore8(nx, 0, NX); vstore8(ny, 0, NY); vstore8(nz, 0, NZ);
         if (box.folds) {
             /* the nearest hit among the starts goes to lane 0 */
@@ -492,7 +510,6 @@ inline void write_leaf(const float X[16], const float Y[16], const float W[16], 
                 NX[0] = NX[best]; NY[0] = NY[best]; NZ[0] = NZ[best];
             }
         }
-        int lanes_used = box.folds ? 1 : min(8, count - k0);
         for (int l = 0; l < lanes_used; ++l) {
             if (!H[l]) {
                 ++*rejected;
@@ -526,23 +543,46 @@ inline void write_leaf(const float X[16], const float Y[16], const float W[16], 
         slots[n].sample = NO_SAMPLE;
 }
 
+/* The two children of a split item. */
+inline void children(work_item it, int cls, int along_u, work_item* a, work_item* b)
+{
+    *a = it; *b = it;
+    uint step = cls == CLS_EYE_SPLIT ? (1u << 16) : 0u;
+    if (along_u) {
+        a->u0 = 2u * it.u0; b->u0 = a->u0 + 1u;
+        a->levels = b->levels = it.levels + 1u + step;
+    } else {
+        a->v0 = 2u * it.v0; b->v0 = a->v0 + 1u;
+        a->levels = b->levels = it.levels + (1u << 8) + step;
+    }
+}
+
+/* The leaf list's sort key: the float bits of the least depth of the leaf's control points. */
+inline uint leaf_key(const float W[16])
+{
+    float w = W[0];
+    for (int k = 1; k < 16; ++k) w = fmin(w, W[k]);
+    return as_uint(fmax(w, 0.0f));
+}
+
 __kernel void bound_split(
     __global const clip_patch* patches,  /* in: every patch, raster-homogeneous */
     __global work_item* pool,            /* in: items [first, first + count); out: children from top */
     uint first, uint count,
     uint top,                            /* first free pool index: children are appended from here */
-    __global uint* appended,             /* in/out: pool items appended so far in the frame (a running count) */
-    uint appended0,                      /* its value before this launch */
-    uint capacity,                       /* pool size in items */
-    __global leaf_slot* slots,           /* out: slots[LEAF_SAMPLES * i ...]: what item first + i wrote */
-    __global ulong* zbuf,                /* in/out: the z-buffer, ws * hs keys */
+    __global uint* appended,             /* in/out: [0] pool items appended so far in the frame (a
+                                            running count); [1] items in the leaf list */
+    uint appended0,                      /* appended[0] before this launch */
+    uint capacity,                       /* pool size in items (the host keeps the leaf list from
+                                            overflowing: it holds at least count more) */
+    __global work_item* leaves,          /* out: the leaf list, appended at appended[1] */
+    __global uint* leaf_keys,            /* out: each leaf's leaf_key */
     __global uint* stats,                /* in/out: NSTATS counters */
     uint ws, uint hs,                    /* sample grid */
-    float near,
-    __global const world_patch* world)   /* in: every patch, world axes, eye at the origin (normals) */
+    float near)
 {
 #if !GROUP_COMPACT
-    /* Each work-item counts and appends its own children with global atomics: no barriers. */
+    /* Each work-item counts and appends its own leaf or children with global atomics: no barriers. */
     uint i = get_global_id(0);
     if (i >= count) return;
     work_item it = pool[first + i];
@@ -550,66 +590,45 @@ __kernel void bound_split(
     sample_box box;
     int along_u = 1;
     int cls = classify(patches + it.patch, it, ws, hs, near, X, Y, W, &box, &along_u);
-    __global leaf_slot* mine = slots + (size_t)LEAF_SAMPLES * i;
-    if (cls == CLS_LEAF) {
-        uint n = 0u, rejected = 0u;
-        float max_err = 0.0f;
-        write_leaf(X, Y, W, box, it, world + it.patch, ws, near, zbuf, mine, &n, &rejected, &max_err);
-        if (n) atomic_add(stats + STAT_SAMPLES, n);
-        if (rejected) atomic_add(stats + STAT_REJECTED, rejected);
-        if (n) atomic_max(stats + STAT_MAX_ERROR, as_uint(max_err));
-    } else {
-        mine->sample = NO_SAMPLE;
-    }
     atomic_inc(stats + cls);
-    if (cls == CLS_SPLIT || cls == CLS_EYE_SPLIT) {
+    if (cls == CLS_LEAF) {
+        uint at = atomic_inc(appended + 1);
+        leaves[at] = it;
+        leaf_keys[at] = leaf_key(W);
+    } else if (cls == CLS_SPLIT || cls == CLS_EYE_SPLIT) {
         uint base = top + (atomic_add(appended, 2u) - appended0);
         if (base + 2u > capacity) { atomic_add(stats + CLS_OVERFLOW, 2u); return; }
-        work_item a = it, b = it;
-        uint step = cls == CLS_EYE_SPLIT ? (1u << 16) : 0u;
-        if (along_u) {
-            a.u0 = 2u * it.u0; b.u0 = a.u0 + 1u;
-            a.levels = b.levels = it.levels + 1u + step;
-        } else {
-            a.v0 = 2u * it.v0; b.v0 = a.v0 + 1u;
-            a.levels = b.levels = it.levels + (1u << 8) + step;
-        }
+        work_item a, b;
+        children(it, cls, along_u, &a, &b);
         pool[base] = a;
         pool[base + 1u] = b;
     }
 #else
-    /* Counters and children gathered per work-group, then one global atomic each. */
-    __local uint lstats[NSTATS];  /* class counters, samples written and rejected, max error bits */
-    __local uint lchildren, lbase;
+    /* Counters, leaves and children gathered per work-group, then one global atomic each. */
+    __local uint lstats[NCLASSES];
+    __local uint lchildren, lleaves, lbase, lleaf_base;
     uint lid = get_local_id(0), i = get_global_id(0);
     if (lid == 0) {
-        for (int k = 0; k < NSTATS; ++k) lstats[k] = 0u;
-        lchildren = 0u;
+        for (int k = 0; k < NCLASSES; ++k) lstats[k] = 0u;
+        lchildren = lleaves = 0u;
     }
     barrier(CLK_LOCAL_MEM_FENCE);
 
     work_item it;
     int cls = -1, along_u = 1;
-    uint my = 0u;
+    uint my = 0u, key = 0u;
     if (i < count) {
         it = pool[first + i];
         float X[16], Y[16], W[16];
         sample_box box;
         cls = classify(patches + it.patch, it, ws, hs, near, X, Y, W, &box, &along_u);
-        __global leaf_slot* mine = slots + (size_t)LEAF_SAMPLES * i;
-        if (cls == CLS_LEAF) {
-            uint n = 0u, rejected = 0u;
-            float max_err = 0.0f;
-            write_leaf(X, Y, W, box, it, world + it.patch, ws, near, zbuf, mine, &n, &rejected, &max_err);
-            if (n) atomic_add(&lstats[STAT_SAMPLES], n);
-            if (rejected) atomic_add(&lstats[STAT_REJECTED], rejected);
-            if (n) atomic_max(&lstats[STAT_MAX_ERROR], as_uint(max_err));
-        } else {
-            mine->sample = NO_SAMPLE;
-        }
         atomic_inc(&lstats[cls]);
-        if (cls == CLS_SPLIT || cls == CLS_EYE_SPLIT)
+        if (cls == CLS_LEAF) {
+            my = atomic_inc(&lleaves);
+            key = leaf_key(W);
+        } else if (cls == CLS_SPLIT || cls == CLS_EYE_SPLIT) {
             my = atomic_add(&lchildren, 2u);
+        }
     }
     barrier(CLK_LOCAL_MEM_FENCE);
     if (lid == 0) {
@@ -618,23 +637,68 @@ __kernel void bound_split(
             lstats[CLS_OVERFLOW] += lchildren;
             lbase = capacity;  /* marks: write nothing */
         }
-        for (int k = 0; k < STAT_MAX_ERROR; ++k)
+        lleaf_base = lleaves ? atomic_add(appended + 1, lleaves) : 0u;
+        for (int k = 0; k < NCLASSES; ++k)
             if (lstats[k]) atomic_add(stats + k, lstats[k]);
-        atomic_max(stats + STAT_MAX_ERROR, lstats[STAT_MAX_ERROR]);
     }
     barrier(CLK_LOCAL_MEM_FENCE);
-    if ((cls == CLS_SPLIT || cls == CLS_EYE_SPLIT) && lbase < capacity) {
-        work_item a = it, b = it;
-        uint step = cls == CLS_EYE_SPLIT ? (1u << 16) : 0u;
-        if (along_u) {
-            a.u0 = 2u * it.u0; b.u0 = a.u0 + 1u;
-            a.levels = b.levels = it.levels + 1u + step;
-        } else {
-            a.v0 = 2u * it.v0; b.v0 = a.v0 + 1u;
-            a.levels = b.levels = it.levels + (1u << 8) + step;
-        }
+    if (cls == CLS_LEAF) {
+        leaves[lleaf_base + my] = it;
+        leaf_keys[lleaf_base + my] = key;
+    } else if ((cls == CLS_SPLIT || cls == CLS_EYE_SPLIT) && lbase < capacity) {
+        work_item a, b;
+        children(it, cls, along_u, &a, &b);
         pool[lbase + my] = a;
         pool[lbase + my + 1u] = b;
+    }
+#endif
+}
+
+__kernel void write_leaves(
+    __global const clip_patch* patches,  /* in: every patch, raster-homogeneous */
+    __global const work_item* leaves,    /* in: leaves [first, first + count), nearest first */
+    uint first, uint count,
+    __global leaf_slot* slots,           /* out: slots[LEAF_SAMPLES * i ...]: what leaf first + i wrote */
+    __global ulong* zbuf,                /* in/out: the z-buffer, ws * hs keys */
+    __global uint* stats,                /* in/out: NSTATS counters */
+    uint ws, uint hs,                    /* sample grid */
+    float near,
+    __global const world_patch* world)   /* in: every patch, world axes, eye at the origin (normals) */
+{
+    uint i = get_global_id(0);
+#if GROUP_COMPACT
+    __local uint lstats[NSTATS];
+    uint lid = get_local_id(0);
+    if (lid == 0)
+        for (int k = STAT_SAMPLES; k < NSTATS; ++k) lstats[k] = 0u;
+    barrier(CLK_LOCAL_MEM_FENCE);
+#endif
+    uint n = 0u, rejected = 0u, occluded = 0u;
+    float max_err = 0.0f;
+    if (i < count) {
+        work_item it = leaves[first + i];
+        float X[16], Y[16], W[16];
+        sample_box box;
+        int along_u = 1;
+        classify(patches + it.patch, it, ws, hs, near, X, Y, W, &box, &along_u);  /* CLS_LEAF again */
+        write_leaf(X, Y, W, box, it, world + it.patch, ws, near, zbuf, slots + (size_t)LEAF_SAMPLES * i,
+                   &n, &rejected, &occluded, &max_err);
+    }
+#if !GROUP_COMPACT
+    __global uint* counters = stats;
+#else
+    __local uint* counters = lstats;
+#endif
+    if (n) atomic_add(counters + STAT_SAMPLES, n);
+    if (rejected) atomic_add(counters + STAT_REJECTED, rejected);
+    if (occluded) atomic_add(counters + STAT_OCCLUDED, occluded);
+    if (n) atomic_max(counters + STAT_MAX_ERROR, as_uint(max_err));
+#if GROUP_COMPACT
+    barrier(CLK_LOCAL_MEM_FENCE);
+    if (lid == 0) {
+        for (int k = STAT_SAMPLES; k < STAT_MAX_ERROR; ++k)
+            if (lstats[k]) atomic_add(stats + k, lstats[k]);
+        atomic_max(stats + STAT_MAX_ERROR, lstats[STAT_MAX_ERROR]);
     }
 #endif
 }

@@ -84,8 +84,10 @@ typedef struct {
 #define NCLASSES        10
 #define STAT_SAMPLES    10  /* samples written (a leaf may write several, or with REFINE none) */
 #define STAT_REJECTED   11  /* REFINE: samples in a leaf's bound that its surface does not reach */
-#define STAT_MAX_ERROR  12  /* float bits of the largest screen distance, in samples, between a written
+#define STAT_OCCLUDED   12  /* REFINE: samples in a leaf's bound skipped, 8 at a time, because the
+                               z-buffer already held a key nearer than any point of the leaf */
+#define STAT_MAX_ERROR  13  /* float bits of the largest screen distance, in samples, between a written
                                sample and the projection of the surface point recorded for it */
-#define NSTATS          13
+#define NSTATS          14
 
 #endif

@@ -41,6 +41,17 @@ inline int zbuffer_write(__global ulong* zbuf, uint s, uint depth_bits, uint pay
 #endif
 }
 
+/* The depth bits of sample s's key, read atomically (other work-items write the z-buffer
+   meanwhile): an OR of nothing. */
+inline uint zbuffer_depth_bits(__global ulong* zbuf, uint s)
+{
+#if ZBUF_ATOMIC64
+    return (uint)(atom_or(zbuf + s, 0UL) >> 32);
+#else
+    return atomic_or((__global uint*)zbuf + 2 * s + 1, 0u);
+#endif
+}
+
 /* A 32-bit hash of a subpatch's identity: the z-buffer payload that breaks depth ties, the same
    whatever order the leaves arrive in. Mirrored by host/records.py: item_hash. */
 inline uint fmix32(uint h)

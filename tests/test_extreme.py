@@ -271,15 +271,18 @@ def test_pole_normals_are_finite_and_the_analytic_limit(mode, name):
 
 
 @pytest.mark.parametrize("name", ["pole_lid.json", "pole_bottom.json"])
-def test_leaves_at_a_pole_miss_no_sample(name):
-    """Each sample of each sheet of surface is written once, whatever the leaf size: the default
-    leaves (16 samples) write as many samples as leaves of 4, up to one tie on a seam. Near a
-    collapsed edge the map from a leaf's (s, t) to the screen is singular, and Newton from the
-    centre's linearisation missed 2 samples of the far sheet at the bottom pole until such
-    ('pinched') leaves were split to one sample and given 8 starts, as folding ones are."""
+def test_pinched_leaves_split_as_in_the_reference(name):
+    """Near a collapsed edge the map from a leaf's (s, t) to the screen is singular, and Newton from
+    the centre's linearisation missed samples there (2 of a hidden sheet on pole_bottom at the
+    default leaf size; with leaves of 24, the visible ones at the pole). A leaf whose boundary curve
+    is pinched is split to one sample and given 8 starts, as a folding one: the device classifies
+    every subpatch as the float64 reference does, which applies the same rule (without it the
+    device had 54 and 50 fewer leaves on these scenes)."""
     scene = _load(name)
-    written = [_render(scene, leaf_size=t, aovs=())[0].stats.samples_written for t in (16.0, 4.0)]
-    assert abs(written[0] - written[1]) <= 1, written
+    ref = reference.subdivide(scene, 96, 96)
+    r, _ = _render(scene, aovs=("uv",))
+    for k in ("leaves", "splits", "empty"):
+        assert r.stats.counts[k] == ref.counts[k], k
 
 
 def test_reference_covers_samples_on_seams():
