@@ -24,7 +24,7 @@ POCL_PLATFORM = "Portable Computing Language"
 PROGRAM_DEFINES = {
     "layout": (),
     "bound_split": ("MAX_LEVEL", "MAX_EYE_SPLITS", "STALL_LEVEL", "LEAF_SIZE", "LEAF_CATMULL", "LEAF_SAMPLES", "REFINE",
-                    "REFINE_TOL", "SUBDIVISION", "GROUP_COMPACT", "ZBUF_ATOMIC64"),
+                    "REFINE_TOL", "SUBDIVISION", "GROUP_COMPACT", "ZBUF_ATOMIC64", "ZBUF_RELAXED_LOAD"),
     "sample": ("LEAF_SAMPLES", "ZBUF_ATOMIC64"),
     "shade": ("ZBUF_ATOMIC64", "N_DISTANT", "N_POINT", "HAS_SPECULAR", "TWO_SIDED", "AOV_NORMAL", "AOV_UV"),
 }
@@ -107,6 +107,16 @@ def has_atomic64(dev):
     return "cl_khr_int64_extended_atomics" in dev.extensions
 
 
+def has_relaxed_loads(dev):
+    """Whether the device compiles OpenCL C 3.0 with device-scope atomics, so that early z can read
+    the z-buffer with relaxed atomic loads (zbuffer.h: ZBUF_RELAXED_LOAD)."""
+    try:
+        c3 = any(v.version >> 22 >= 3 for v in dev.opencl_c_all_versions)
+        return c3 and "__opencl_c_atomic_scope_device" in {f.name for f in dev.opencl_c_features}
+    except (cl.Error, AttributeError):   # an OpenCL 1.x runtime or pyopencl without these queries
+        return False
+
+
 @functools.lru_cache(maxsize=None)
 def context_for(dev):
     """(context, profiling queue) for a device, made once per process."""
@@ -126,7 +136,8 @@ def _format(value):
 
 
 def build_options(name, defines):
-    return [f"-D{k}={_format(defines[k])}" for k in PROGRAM_DEFINES[name]] + ["-I", str(kernel_dir())]
+    std = ["-cl-std=CL3.0"] if "ZBUF_RELAXED_LOAD" in PROGRAM_DEFINES[name] and defines["ZBUF_RELAXED_LOAD"] else []
+    return [f"-D{k}={_format(defines[k])}" for k in PROGRAM_DEFINES[name]] + std + ["-I", str(kernel_dir())]
 
 
 def program_source(name):
@@ -218,11 +229,12 @@ def check_layout(ctx, queue):
                           f"host/records.py {want} on {describe(ctx.devices[0])}")
 
 
-def kernel_defines(scene, options, atomic64, cpu=False):
+def kernel_defines(scene, options, atomic64, cpu=False, relaxed=False):
     """The one dict of -D defines that specialises the kernels to a scene and its options.
     With options.specialise off every feature is compiled in: light counts become kernel arguments
     (N_DISTANT = N_POINT = -1), specular and both AOVs on (their buffers are then written too).
-    cpu: the device is a CPU (bound_split.cl: GROUP_COMPACT)."""
+    cpu: the device is a CPU (bound_split.cl: GROUP_COMPACT); relaxed: it has relaxed atomic loads
+    (has_relaxed_loads)."""
     kinds = [light.kind for light in scene.lights]
     n_lit = kinds.count("distant") + kinds.count("point")
     used = set(int(m) for m in np.unique(scene.patch_material)) if len(scene.patch_material) else set()
@@ -239,6 +251,7 @@ def kernel_defines(scene, options, atomic64, cpu=False):
         "SUBDIVISION": SUBDIVISION_FORMS.index(options.subdivision),
         "GROUP_COMPACT": not cpu,
         "ZBUF_ATOMIC64": bool(atomic64),
+        "ZBUF_RELAXED_LOAD": bool(relaxed),
         "N_DISTANT": -1 if every else kinds.count("distant"),
         "N_POINT": -1 if every else kinds.count("point"),
         "HAS_SPECULAR": every or (n_lit > 0 and any(scene.materials[m].ks > 0 for m in used)),

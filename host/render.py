@@ -148,7 +148,8 @@ def render(scene, options=None):
     host_ms = 1e3 * (time.perf_counter() - t0)
     t_build = time.perf_counter()
     ctx, queue = devmod.context_for(dev)
-    defines = devmod.kernel_defines(scene, options, atomic64, cpu=bool(dev.type & cl.device_type.CPU))
+    defines = devmod.kernel_defines(scene, options, atomic64, cpu=bool(dev.type & cl.device_type.CPU),
+                                    relaxed=devmod.has_relaxed_loads(dev))
     programs = {name: devmod.get_kernels(ctx, name, defines) for name in ("bound_split", "sample", "shade")}
     programs["atomic64"] = atomic64
     limit = devmod.kernel_work_group_limit(programs["bound_split"].bound_split, dev)

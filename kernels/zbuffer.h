@@ -5,6 +5,7 @@
    An empty sample holds ZBUF_EMPTY (above every key, since depths are finite and positive).
 
    Compile-time constants:
+     ZBUF_RELAXED_LOAD 0|1  see zbuffer_depth_bits (host/device.py: has_relaxed_loads)
      ZBUF_ATOMIC64  0|1  1: one 64-bit atom_min per write (cl_khr_int64_extended_atomics).
                          0: devices without it. 32-bit atomic_min on the depth word; a write that
                          lowers the depth clears the payload word; then kernel payload_min takes the
@@ -42,10 +43,19 @@ inline int zbuffer_write(__global ulong* zbuf, uint s, uint depth_bits, uint pay
 }
 
 /* The depth bits of sample s's key, read atomically (other work-items write the z-buffer
-   meanwhile): an OR of nothing. */
+   meanwhile): with ZBUF_RELAXED_LOAD (OpenCL C 3.0 with device-scope atomics, the program built
+   with -cl-std=CL3.0) a relaxed atomic load, a plain load on x86; else an OR of nothing, which
+   compilers turn into a fence and a load (early z took 0.84x the time of write_leaves with the
+   load against the OR on PoCL, 1024x1024). */
 inline uint zbuffer_depth_bits(__global ulong* zbuf, uint s)
 {
-#if ZBUF_ATOMIC64
+#if ZBUF_RELAXED_LOAD && ZBUF_ATOMIC64
+    return (uint)(atomic_load_explicit((volatile __global atomic_ulong*)(zbuf + s), memory_order_relaxed,
+                                       memory_scope_device) >> 32);
+#elif ZBUF_RELAXED_LOAD
+    return atomic_load_explicit((volatile __global atomic_uint*)zbuf + 2 * s + 1, memory_order_relaxed,
+                                memory_scope_device);
+#elif ZBUF_ATOMIC64
     return (uint)(atom_or(zbuf + s, 0UL) >> 32);
 #else
     return atomic_or((__global uint*)zbuf + 2 * s + 1, 0u);

@@ -232,15 +232,19 @@ def test_bit_identical_across_runs_work_group_sizes_and_zbuffer_modes(teapot):
 
 
 def test_group_compaction_gives_the_identical_image(teapot, monkeypatch):
-    """bound_split's two ways of appending children (GROUP_COMPACT: per work-group, as GPUs get,
-    or per work-item, as CPUs get) give the same frame: the z-buffer keeps the least key."""
+    """bound_split's two ways of appending children and leaves (GROUP_COMPACT: per work-group, as
+    GPUs get, or per work-item, as CPUs get), and early z's two ways of reading the z-buffer (an
+    atomic OR of 0, or on OpenCL C 3.0 a relaxed atomic load) give the same frame: the z-buffer
+    keeps the least key."""
     kw = dict(width=128, height=128, aovs=("uv", "normal"))
     cpu = _render(teapot, **kw)
     plain = patchcl.device.kernel_defines
-    monkeypatch.setattr(patchcl.device, "kernel_defines",
-                        lambda scene, options, atomic64, cpu=False: plain(scene, options, atomic64, cpu=False))
+    monkeypatch.setattr(patchcl.device, "kernel_defines", lambda scene, options, atomic64, cpu=False, relaxed=False:
+                        plain(scene, options, atomic64, cpu=False, relaxed=False))
     gpu = _render(teapot, **kw)
     assert cpu.stats.defines["GROUP_COMPACT"] is False and gpu.stats.defines["GROUP_COMPACT"] is True
+    assert gpu.stats.defines["ZBUF_RELAXED_LOAD"] is False
+    assert cpu.stats.defines["ZBUF_RELAXED_LOAD"] is patchcl.device.has_relaxed_loads(patchcl.device.select_device(None))
     for a, b in ((cpu.color, gpu.color), (cpu.z, gpu.z), (cpu.patch, gpu.patch), (cpu.uv, gpu.uv)):
         assert a.tobytes() == b.tobytes()
 
