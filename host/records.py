@@ -7,6 +7,8 @@ CLIP_PATCH = np.dtype([("x", "<f4", 16), ("y", "<f4", 16), ("w", "<f4", 16)])
 WORLD_PATCH = np.dtype([("x", "<f4", 16), ("y", "<f4", 16), ("z", "<f4", 16)])
 LEAF_SLOT = np.dtype([("sample", "<u4"), ("depth_bits", "<u4"), ("s", "<f4"), ("t", "<f4"),
                       ("normal", "<f4", 3), ("pad", "<u4")])
+LEAF_RECORD = np.dtype([("item", WORK_ITEM), ("i0", "<i4"), ("j0", "<i4"), ("ni", "<i4"), ("nj", "<i4"),
+                        ("folds", "<i4"), ("k2", "<f4")])
 HIT_RECORD = np.dtype([("patch", "<u4"), ("u", "<f4"), ("v", "<f4"), ("levels", "<u4"),
                        ("normal", "<f4", 3), ("pad", "<u4")])
 MATERIAL = np.dtype([("color", "<f4", 3), ("ka", "<f4"), ("kd", "<f4"), ("ks", "<f4"),
@@ -28,6 +30,7 @@ def expected_layout():
             WORLD_PATCH.itemsize, WORLD_PATCH.fields["y"][1], WORLD_PATCH.fields["z"][1],
             LEAF_SLOT.itemsize, LEAF_SLOT.fields["depth_bits"][1], LEAF_SLOT.fields["t"][1],
             LEAF_SLOT.fields["normal"][1],
+            LEAF_RECORD.itemsize, LEAF_RECORD.fields["i0"][1], LEAF_RECORD.fields["k2"][1],
             HIT_RECORD.itemsize, HIT_RECORD.fields["u"][1], HIT_RECORD.fields["levels"][1],
             HIT_RECORD.fields["normal"][1],
             MATERIAL.itemsize, MATERIAL.fields["ka"][1], MATERIAL.fields["specular_color"][1],

@@ -23,14 +23,14 @@ import numpy as np
 import pyopencl as cl
 
 from .device import leaf_samples, scratch_buffer
-from .records import EXTRA_STATS, LEAF_SLOT, STAT_NAMES, WORK_ITEM
+from .records import EXTRA_STATS, LEAF_RECORD, LEAF_SLOT, STAT_NAMES, WORK_ITEM
 
 PROGRESS_SECONDS = 0.5  # --progress prints at most this often
 MIN_BUDGET_ITEMS = 4096  # the smallest pool worth launching kernels for
 POOL_MEMORY_FRACTION = 0.4  # of the device's global memory at most (the frame buffers take up to 0.5)
 LEAF_LIST_CHUNKS = 4  # the leaf list holds this many chunks' worth of leaves between sorts
 LEAF_CHUNK = 8192  # write_leaves takes at most this many leaves a launch (their slots: 76 MB at t = 16)
-LEAF_BYTES = WORK_ITEM.itemsize + 4  # a listed leaf and its sort key
+LEAF_BYTES = LEAF_RECORD.itemsize + 8  # a listed leaf, its sort key and its place in the order
 
 
 class RenderError(RuntimeError):
@@ -108,7 +108,7 @@ def schedule(budget_bytes, max_alloc, n_patches, max_level, slots_per_item=1):
     capacity = int(budget_bytes) * depth // (WORK_ITEM.itemsize * depth + chunk_item_bytes(slots_per_item))
     capacity = min(capacity, max_alloc // WORK_ITEM.itemsize, 2**31)
     chunk = (capacity - n_patches) // depth
-    return capacity, min(chunk, max_alloc // slot_bytes, max_alloc // (LEAF_LIST_CHUNKS * WORK_ITEM.itemsize))
+    return capacity, min(chunk, max_alloc // slot_bytes, max_alloc // (LEAF_LIST_CHUNKS * LEAF_RECORD.itemsize))
 
 
 def subdivide(queue, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf_g, zrec_g, options):
@@ -153,8 +153,9 @@ def subdivide(queue, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf_g,
     appended_g = cl.Buffer(ctx, mf.READ_WRITE, 8)  # children appended so far, leaves listed (bound_split.cl)
     cl.enqueue_fill_buffer(queue, appended_g, np.uint32(0), 0, 8)
     leaf_cap = LEAF_LIST_CHUNKS * max_chunk
-    leaves_g = scratch_buffer(ctx, "leaves", leaf_cap * WORK_ITEM.itemsize)
+    leaves_g = scratch_buffer(ctx, "leaves", leaf_cap * LEAF_RECORD.itemsize)
     keys_g = scratch_buffer(ctx, "leaf_keys", leaf_cap * 4)
+    order_g = scratch_buffer(ctx, "leaf_order", leaf_cap * 4)
     n_stats = len(STAT_NAMES) + len(EXTRA_STATS)
     stats_g = cl.Buffer(ctx, mf.READ_WRITE, 4 * n_stats)
     cl.enqueue_fill_buffer(queue, stats_g, np.uint32(0), 0, 4 * n_stats)
@@ -174,20 +175,18 @@ def subdivide(queue, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf_g,
     # Arguments that stay for the frame are set once (clSetKernelArg costs about 12 us on PoCL).
     bound_split.set_args(clip_g, pool_g, u32(0), u32(0), u32(0), appended_g, u32(0), u32(capacity),
                          leaves_g, keys_g, stats_g, u32(ws), u32(hs), np.float32(near))
-    write_leaves.set_args(clip_g, leaves_g, u32(0), u32(0), slots_g, zbuf_g, stats_g, u32(ws), u32(hs),
+    write_leaves.set_args(clip_g, leaves_g, order_g, u32(0), u32(0), slots_g, zbuf_g, stats_g, u32(ws), u32(hs),
                           np.float32(near), world_g)
-    commit.set_args(leaves_g, u32(0), u32(0), slots_g, zbuf_g, zrec_g)
+    commit.set_args(leaves_g, order_g, u32(0), u32(0), slots_g, zbuf_g, zrec_g)
     if payload_min is not None:
-        payload_min.set_args(leaves_g, u32(0), u32(0), slots_g, zbuf_g)
+        payload_min.set_args(leaves_g, order_g, u32(0), u32(0), slots_g, zbuf_g)
 
     def write_listed(n):
         """Sort the n listed leaves nearest first and write them, in chunks; empties the list."""
         nonlocal slots_cap, slots_g
         keys = np.empty(n, dtype=np.uint32)
-        items = np.empty(n, dtype=WORK_ITEM)
         cl.enqueue_copy(queue, keys, keys_g)
-        cl.enqueue_copy(queue, items, leaves_g)
-        cl.enqueue_copy(queue, leaves_g, np.ascontiguousarray(items[np.argsort(keys, kind="stable")]))
+        cl.enqueue_copy(queue, order_g, np.argsort(keys, kind="stable").astype(np.uint32))
         cl.enqueue_fill_buffer(queue, appended_g, np.uint32(0), 4, 4)
         stats.leaf_sorts += 1
         step = min(max_chunk, LEAF_CHUNK)
@@ -196,10 +195,10 @@ def subdivide(queue, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf_g,
             if k > slots_cap:
                 slots_cap = min(step, max(k, 2 * slots_cap))
                 slots_g = scratch_buffer(ctx, "slots", slots_cap * slot_bytes)
-                for kernel, arg in ((write_leaves, 4), (commit, 3)) + (((payload_min, 3),) if payload_min else ()):
+                for kernel, arg in ((write_leaves, 5), (commit, 4)) + (((payload_min, 4),) if payload_min else ()):
                     kernel.set_arg(arg, slots_g)
             gsize = _round_up(k, wg)
-            for kernel, arg in ((write_leaves, 2), (payload_min, 1), (commit, 1)):
+            for kernel, arg in ((write_leaves, 3), (payload_min, 2), (commit, 2)):
                 if kernel is not None:
                     kernel.set_arg(arg, u32(first))
                     kernel.set_arg(arg + 1, u32(k))

@@ -575,7 +575,7 @@ __kernel void bound_split(
     uint appended0,                      /* appended[0] before this launch */
     uint capacity,                       /* pool size in items (the host keeps the leaf list from
                                             overflowing: it holds at least count more) */
-    __global work_item* leaves,          /* out: the leaf list, appended at appended[1] */
+    __global leaf_record* leaves,        /* out: the leaf list, appended at appended[1] */
     __global uint* leaf_keys,            /* out: each leaf's leaf_key */
     __global uint* stats,                /* in/out: NSTATS counters */
     uint ws, uint hs,                    /* sample grid */
@@ -593,7 +593,7 @@ __kernel void bound_split(
     atomic_inc(stats + cls);
     if (cls == CLS_LEAF) {
         uint at = atomic_inc(appended + 1);
-        leaves[at] = it;
+        leaves[at] = (leaf_record){it, box.i0, box.j0, box.ni, box.nj, box.folds, box.k2};
         leaf_keys[at] = leaf_key(W);
     } else if (cls == CLS_SPLIT || cls == CLS_EYE_SPLIT) {
         uint base = top + (atomic_add(appended, 2u) - appended0);
@@ -615,12 +615,12 @@ __kernel void bound_split(
     barrier(CLK_LOCAL_MEM_FENCE);
 
     work_item it;
+    sample_box box;
     int cls = -1, along_u = 1;
     uint my = 0u, key = 0u;
     if (i < count) {
         it = pool[first + i];
         float X[16], Y[16], W[16];
-        sample_box box;
         cls = classify(patches + it.patch, it, ws, hs, near, X, Y, W, &box, &along_u);
         atomic_inc(&lstats[cls]);
         if (cls == CLS_LEAF) {
@@ -643,7 +643,7 @@ __kernel void bound_split(
     }
     barrier(CLK_LOCAL_MEM_FENCE);
     if (cls == CLS_LEAF) {
-        leaves[lleaf_base + my] = it;
+        leaves[lleaf_base + my] = (leaf_record){it, box.i0, box.j0, box.ni, box.nj, box.folds, box.k2};
         leaf_keys[lleaf_base + my] = key;
     } else if ((cls == CLS_SPLIT || cls == CLS_EYE_SPLIT) && lbase < capacity) {
         work_item a, b;
@@ -656,7 +656,8 @@ __kernel void bound_split(
 
 __kernel void write_leaves(
     __global const clip_patch* patches,  /* in: every patch, raster-homogeneous */
-    __global const work_item* leaves,    /* in: leaves [first, first + count), nearest first */
+    __global const leaf_record* leaves,  /* in: the leaf list */
+    __global const uint* order,          /* in: leaves[order[first + i]], i < count: nearest first */
     uint first, uint count,
     __global leaf_slot* slots,           /* out: slots[LEAF_SAMPLES * i ...]: what leaf first + i wrote */
     __global ulong* zbuf,                /* in/out: the z-buffer, ws * hs keys */
@@ -676,11 +677,11 @@ __kernel void write_leaves(
     uint n = 0u, rejected = 0u, occluded = 0u;
     float max_err = 0.0f;
     if (i < count) {
-        work_item it = leaves[first + i];
+        leaf_record r = leaves[order[first + i]];
+        work_item it = r.item;
         float X[16], Y[16], W[16];
-        sample_box box;
-        int along_u = 1;
-        classify(patches + it.patch, it, ws, hs, near, X, Y, W, &box, &along_u);  /* CLS_LEAF again */
+        subpatch(patches + it.patch, it.u0, LEVEL_U(it.levels), it.v0, LEVEL_V(it.levels), X, Y, W);
+        sample_box box = {r.i0, r.j0, r.ni, r.nj, r.folds, r.k2};
         write_leaf(X, Y, W, box, it, world + it.patch, ws, near, zbuf, slots + (size_t)LEAF_SAMPLES * i,
                    &n, &rejected, &occluded, &max_err);
     }

@@ -12,6 +12,7 @@ __kernel void layout_check(__global uint* out)
     out[k++] = sizeof(world_patch); out[k++] = OFF(world_patch, y); out[k++] = OFF(world_patch, z);
     out[k++] = sizeof(leaf_slot);   out[k++] = OFF(leaf_slot, depth_bits); out[k++] = OFF(leaf_slot, t);
     out[k++] = OFF(leaf_slot, normal);
+    out[k++] = sizeof(leaf_record); out[k++] = OFF(leaf_record, i0); out[k++] = OFF(leaf_record, k2);
     out[k++] = sizeof(hit_record);  out[k++] = OFF(hit_record, u);  out[k++] = OFF(hit_record, levels);
     out[k++] = OFF(hit_record, normal);
     out[k++] = sizeof(material);    out[k++] = OFF(material, ka);   out[k++] = OFF(material, specular_color);

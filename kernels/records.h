@@ -60,6 +60,15 @@ typedef struct {
 
 #define NO_SAMPLE 0xffffffffu
 
+/* A listed leaf (bound_split -> write_leaves): the subpatch and what classify found of it (its
+   sample box, whether it folds or is pinched, its net scale), so that it is not classified again. */
+typedef struct {
+    work_item item;
+    int i0, j0, ni, nj;
+    int folds;
+    float k2;
+} leaf_record;
+
 /* Phong material (see host/scene.py for the meaning of each field). */
 typedef struct {
     float color[3];

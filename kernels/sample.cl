@@ -1,4 +1,4 @@
-/* The z-buffer's record pass (thesis chapter 5): after a chunk's leaves have written their keys,
+/* The z-buffer's record pass (thesis chapter 5): after a chunk of leaves has written its keys,
    each sample whose key a leaf of the chunk holds stores that leaf's hit record (patch, (u, v),
    levels) for the deferred shading pass. A later chunk's nearer leaf overwrites both.
 
@@ -9,7 +9,7 @@
 
 /* Two-pass z-buffer only: the least payload among the leaves at the sample's depth. */
 __kernel void payload_min(
-    __global const work_item* pool, uint first, uint count,
+    __global const leaf_record* leaves, __global const uint* order, uint first, uint count,
     __global const leaf_slot* slots,
     __global ulong* zbuf)
 {
@@ -17,7 +17,7 @@ __kernel void payload_min(
     if (i >= count) return;
     __global const leaf_slot* mine = slots + (size_t)LEAF_SAMPLES * i;
     if (mine->sample == NO_SAMPLE) return;
-    work_item it = pool[first + i];
+    work_item it = leaves[order[first + i]].item;
     uint payload = item_hash(it.patch, it.u0, it.v0, it.levels);
     __global uint* words = (__global uint*)zbuf;
     for (uint k = 0; k < LEAF_SAMPLES && mine[k].sample != NO_SAMPLE; ++k)
@@ -26,7 +26,8 @@ __kernel void payload_min(
 }
 
 __kernel void commit(
-    __global const work_item* pool, uint first, uint count,  /* in: the chunk's items */
+    __global const leaf_record* leaves,                       /* in: the leaf list */
+    __global const uint* order, uint first, uint count,       /* in: the chunk's leaves, leaves[order[first + i]] */
     __global const leaf_slot* slots,                          /* in: what each one wrote */
     __global const ulong* zbuf,                               /* in: keys after the chunk */
     __global hit_record* zrec)                                /* out: record of each sample's winner */
@@ -35,7 +36,7 @@ __kernel void commit(
     if (i >= count) return;
     __global const leaf_slot* mine = slots + (size_t)LEAF_SAMPLES * i;
     if (mine->sample == NO_SAMPLE) return;
-    work_item it = pool[first + i];
+    work_item it = leaves[order[first + i]].item;
     uint payload = item_hash(it.patch, it.u0, it.v0, it.levels);
     int lu = (int)LEVEL_U(it.levels), lv = (int)LEVEL_V(it.levels);
     for (uint k = 0; k < LEAF_SAMPLES && mine[k].sample != NO_SAMPLE; ++k) {
