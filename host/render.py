@@ -19,7 +19,7 @@ from .options import RenderOptions
 from .patches import make_pieces, to_clip, to_world
 from .records import HIT_RECORD
 from .shade import shade
-from .subdivide import RenderError, subdivide
+from .subdivide import RenderError, collect_counts, subdivide
 
 MAX_FRAME_BYTES_FRACTION = 0.5  # of the device's global memory, for the frame buffers
 
@@ -177,6 +177,7 @@ def render(scene, options=None):
                     zbuf_g, zrec_g, options)
     images, shade_events = shade(queue, programs["shade"], defines, zbuf_g, zrec_g, world_g,
                                  pieces, scene, view)
+    collect_counts(sub)
     total_ms = host_ms + 1e3 * (time.perf_counter() - t0)
     devmod.release_buffers(devmod.KEEP_BUFFER_BYTES)
 

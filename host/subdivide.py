@@ -58,6 +58,8 @@ class SubdivisionStats:
     bytes_budget: int = 0
     peak_bytes: int = 0
     events: list = field(default_factory=list)            # (stage, cl.Event)
+    _counts: object = field(default=None, repr=False)     # the counters being read (collect_counts)
+    _counts_event: object = field(default=None, repr=False)
 
 
 def _round_up(n, m):
@@ -175,15 +177,18 @@ def subdivide(queue, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf_g,
     # Arguments that stay for the frame are set once (clSetKernelArg costs about 12 us on PoCL).
     bound_split.set_args(clip_g, pool_g, u32(0), u32(0), u32(0), appended_g, u32(0), u32(capacity),
                          leaves_g, keys_g, stats_g, u32(ws), u32(hs), np.float32(near))
-    write_leaves.set_args(clip_g, leaves_g, order_g, u32(0), u32(0), slots_g, zbuf_g, stats_g, u32(ws), u32(hs),
-                          np.float32(near), world_g)
-    commit.set_args(leaves_g, order_g, u32(0), u32(0), slots_g, zbuf_g, zrec_g)
-    if payload_min is not None:
-        payload_min.set_args(leaves_g, order_g, u32(0), u32(0), slots_g, zbuf_g)
+    leaf_args_set = False
 
     def write_listed(n):
         """Sort the n listed leaves nearest first and write them, in chunks; empties the list."""
-        nonlocal slots_cap, slots_g
+        nonlocal slots_cap, slots_g, leaf_args_set
+        if not leaf_args_set:  # here rather than before the first chunk, which then starts sooner
+            write_leaves.set_args(clip_g, leaves_g, order_g, u32(0), u32(0), slots_g, zbuf_g, stats_g, u32(ws),
+                                  u32(hs), np.float32(near), world_g)
+            commit.set_args(leaves_g, order_g, u32(0), u32(0), slots_g, zbuf_g, zrec_g)
+            if payload_min is not None:
+                payload_min.set_args(leaves_g, order_g, u32(0), u32(0), slots_g, zbuf_g)
+            leaf_args_set = True
         keys = np.empty(n, dtype=np.uint32)
         cl.enqueue_copy(queue, keys, keys_g)
         cl.enqueue_copy(queue, order_g, np.argsort(keys, kind="stable").astype(np.uint32))
@@ -256,13 +261,23 @@ def subdivide(queue, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf_g,
 
     if listed:
         write_listed(listed)
-    counts = np.empty(n_stats, dtype=np.uint32)
-    cl.enqueue_copy(queue, counts, stats_g)
+    # The counters are read without waiting: the caller enqueues shading first (collect_counts).
+    stats._counts = np.empty(n_stats, dtype=np.uint32)
+    stats._counts_event = cl.enqueue_copy(queue, stats._counts, stats_g, is_blocking=False)
+    stats.peak_bytes = stats.peak_items * item + slots_cap * slot_bytes + leaf_cap * LEAF_BYTES
+    return stats
+
+
+def collect_counts(stats):
+    """Fill stats' counters from the device once subdivide's last read has finished."""
+    if stats._counts_event is None:
+        return stats
+    stats._counts_event.wait()
+    counts, stats._counts_event = stats._counts, None
     stats.counts = dict(zip(STAT_NAMES, (int(c) for c in counts)))
     extra = dict(zip(EXTRA_STATS, counts[len(STAT_NAMES):]))
     stats.samples_written = int(extra["samples_written"])
     stats.samples_rejected = int(extra["samples_rejected"])
     stats.samples_occluded = int(extra["samples_occluded"])
     stats.max_error_samples = float(extra["max_error_bits"].view(np.float32))
-    stats.peak_bytes = stats.peak_items * item + slots_cap * slot_bytes + leaf_cap * LEAF_BYTES
     return stats
