@@ -177,18 +177,18 @@ def subdivide(queue, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf_g,
     # Arguments that stay for the frame are set once (clSetKernelArg costs about 12 us on PoCL).
     bound_split.set_args(clip_g, pool_g, u32(0), u32(0), u32(0), appended_g, u32(0), u32(capacity),
                          leaves_g, keys_g, stats_g, u32(ws), u32(hs), np.float32(near))
-    leaf_args_set = False
+
+    def set_leaf_args():
+        """The leaf kernels' arguments for the frame: set while the first chunk runs."""
+        write_leaves.set_args(clip_g, leaves_g, order_g, u32(0), u32(0), slots_g, zbuf_g, stats_g, u32(ws),
+                              u32(hs), np.float32(near), world_g)
+        commit.set_args(leaves_g, order_g, u32(0), u32(0), slots_g, zbuf_g, zrec_g)
+        if payload_min is not None:
+            payload_min.set_args(leaves_g, order_g, u32(0), u32(0), slots_g, zbuf_g)
 
     def write_listed(n):
         """Sort the n listed leaves nearest first and write them, in chunks; empties the list."""
-        nonlocal slots_cap, slots_g, leaf_args_set
-        if not leaf_args_set:  # here rather than before the first chunk, which then starts sooner
-            write_leaves.set_args(clip_g, leaves_g, order_g, u32(0), u32(0), slots_g, zbuf_g, stats_g, u32(ws),
-                                  u32(hs), np.float32(near), world_g)
-            commit.set_args(leaves_g, order_g, u32(0), u32(0), slots_g, zbuf_g, zrec_g)
-            if payload_min is not None:
-                payload_min.set_args(leaves_g, order_g, u32(0), u32(0), slots_g, zbuf_g)
-            leaf_args_set = True
+        nonlocal slots_cap, slots_g
         keys = np.empty(n, dtype=np.uint32)
         cl.enqueue_copy(queue, keys, keys_g)
         cl.enqueue_copy(queue, order_g, np.argsort(keys, kind="stable").astype(np.uint32))
@@ -225,6 +225,8 @@ def subdivide(queue, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf_g,
         for arg, value in ((2, first), (3, k), (4, top), (6, appended)):
             bound_split.set_arg(arg, u32(value))
         stats.events.append(("bound_split", cl.enqueue_nd_range_kernel(queue, bound_split, (gsize,), (wg,))))
+        if not stats.chunks:
+            set_leaf_args()
         cl.enqueue_copy(queue, counters, appended_g)  # blocking: the one read per chunk
         children = (int(counters[0]) - appended) % 2**32
         appended, listed = int(counters[0]), int(counters[1])
