@@ -11,8 +11,8 @@ listed) are read per chunk; arguments that stay for the frame are set once.
 
 Leaves go to a list of LEAF_LIST_CHUNKS * K items. When the next chunk could overflow it, and at the
 end, the host sorts the list by each leaf's least control-point depth (nearest first) and
-write_leaves runs over it in chunks of at most K leaves, each followed by commit: hidden leaves then
-find their samples covered and skip Newton (early z).
+write_leaves runs over it in chunks of at most LEAF_CHUNK leaves, each followed by commit: hidden
+leaves then find their samples covered and skip Newton (early z).
 """
 from dataclasses import dataclass, field
 import math
