@@ -253,6 +253,7 @@ def test_tiny_budget_gives_the_identical_image(teapot):
     big = _render(teapot, width=200, height=200, aovs=("uv",))
     small = _render(teapot, width=200, height=200, aovs=("uv",), budget_mib=1.0)
     assert small.stats.chunks > 3 * len(small.stats.items_per_level)
+    assert small.stats.leaf_sorts > 1 == big.stats.leaf_sorts   # the leaf list filled up and was written in parts
     assert small.stats.peak_worklist_bytes <= small.stats.budget_bytes
     for a, b in ((big.color, small.color), (big.z, small.z), (big.patch, small.patch), (big.uv, small.uv)):
         assert a.tobytes() == b.tobytes()
