@@ -30,7 +30,7 @@ MIN_BUDGET_ITEMS = 4096  # the smallest pool worth launching kernels for
 POOL_MEMORY_FRACTION = 0.4  # of the device's global memory at most (the frame buffers take up to 0.5)
 LEAF_LIST_CHUNKS = 4  # the leaf list holds this many chunks' worth of leaves between sorts
 LEAF_CHUNK = 8192  # write_leaves takes at most this many leaves a launch (their slots: 76 MB at t = 16)
-LEAF_BYTES = LEAF_RECORD.itemsize + 8  # a listed leaf, its sort key and its place in the order
+LEAF_BYTES = LEAF_RECORD.itemsize + 12  # a listed leaf, its sort key (8 bytes) and its place in the order
 
 
 class RenderError(RuntimeError):
@@ -156,7 +156,7 @@ def subdivide(queue, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf_g,
     cl.enqueue_fill_buffer(queue, appended_g, np.uint32(0), 0, 8)
     leaf_cap = LEAF_LIST_CHUNKS * max_chunk
     leaves_g = scratch_buffer(ctx, "leaves", leaf_cap * LEAF_RECORD.itemsize)
-    keys_g = scratch_buffer(ctx, "leaf_keys", leaf_cap * 4)
+    keys_g = scratch_buffer(ctx, "leaf_keys", leaf_cap * 8)
     order_g = scratch_buffer(ctx, "leaf_order", leaf_cap * 4)
     n_stats = len(STAT_NAMES) + len(EXTRA_STATS)
     stats_g = cl.Buffer(ctx, mf.READ_WRITE, 4 * n_stats)
@@ -187,11 +187,14 @@ def subdivide(queue, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf_g,
             payload_min.set_args(leaves_g, order_g, u32(0), u32(0), slots_g, zbuf_g)
 
     def write_listed(n):
-        """Sort the n listed leaves nearest first and write them, in chunks; empties the list."""
+        """Sort the n listed leaves by tile, nearest first in each (bound_split.cl: leaf_key), and write
+        them, in chunks; empties the list."""
         nonlocal slots_cap, slots_g
-        keys = np.empty(n, dtype=np.uint32)
+        keys = np.empty(n, dtype=np.uint64)
         cl.enqueue_copy(queue, keys, keys_g)
-        cl.enqueue_copy(queue, order_g, np.argsort(keys, kind="stable").astype(np.uint32))
+        # Any order of equal keys gives the same frame; numpy's default argsort took 0.24x the
+        # time of its stable one here (17,000 keys: 0.28 ms).
+        cl.enqueue_copy(queue, order_g, np.argsort(keys).astype(np.uint32))
         cl.enqueue_fill_buffer(queue, appended_g, np.uint32(0), 4, 4)
         stats.leaf_sorts += 1
         step = min(max_chunk, LEAF_CHUNK)
