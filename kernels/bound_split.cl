@@ -569,8 +569,8 @@ inline void children(work_item it, int cls, int along_u, work_item* a, work_item
    sample (row-major) in the high word, the float bits of the least depth of its control points in
    the low word. Front to back within a tile, so hidden leaves still find their samples covered
    (early z), and tile by tile, so that consecutive leaves touch the same z-buffer lines: against
-   one front-to-back order over the frame, write_leaves took 0.71x and commit 0.67x at 1024x1024
-   (tiles of 16: 0.86x, 0.74x; 64: 0.84x, 0.93x). */
+   one front-to-back order over the frame, write_leaves took 0.71x and commit 0.69x at 1024x1024
+   (the frame 0.84x; tiles of 16 or 64 gained less: 0.94x, 0.95x). */
 #define SORT_TILE 32
 
 inline ulong leaf_key(const float W[16], sample_box box, uint ws)
