@@ -24,9 +24,9 @@ POCL_PLATFORM = "Portable Computing Language"
 PROGRAM_DEFINES = {
     "layout": (),
     "bound_split": ("MAX_LEVEL", "MAX_EYE_SPLITS", "STALL_LEVEL", "LEAF_SIZE", "LEAF_CATMULL", "LEAF_SAMPLES", "REFINE",
-                    "REFINE_TOL", "SUBDIVISION", "GROUP_COMPACT", "ZBUF_ATOMIC64", "ZBUF_RELAXED_LOAD"),
-    "sample": ("LEAF_SAMPLES", "ZBUF_ATOMIC64"),
-    "shade": ("ZBUF_ATOMIC64", "N_DISTANT", "N_POINT", "HAS_SPECULAR", "TWO_SIDED", "AOV_NORMAL", "AOV_UV"),
+                    "REFINE_TOL", "SUBDIVISION", "GROUP_COMPACT", "ZBUF_ATOMIC64", "ZBUF_RELAXED_LOAD", "TARGET_CLWB"),
+    "sample": ("LEAF_SAMPLES", "ZBUF_ATOMIC64", "TARGET_CLWB"),
+    "shade": ("TARGET_CLWB", "ZBUF_ATOMIC64", "N_DISTANT", "N_POINT", "HAS_SPECULAR", "TWO_SIDED", "AOV_NORMAL", "AOV_UV"),
 }
 
 
@@ -115,6 +115,24 @@ def has_relaxed_loads(dev):
         return c3 and "__opencl_c_atomic_scope_device" in {f.name for f in dev.opencl_c_features}
     except (cl.Error, AttributeError):   # an OpenCL 1.x runtime or pyopencl without these queries
         return False
+
+
+@functools.lru_cache(maxsize=None)
+def _cpu_flags():
+    """The host CPU's feature flags (Linux /proc/cpuinfo); empty where there is none."""
+    try:
+        text = Path("/proc/cpuinfo").read_text(encoding="utf-8", errors="replace")
+    except OSError:
+        return frozenset()
+    line = next((l for l in text.splitlines() if l.startswith("flags")), "")
+    return frozenset(line.partition(":")[2].split())
+
+
+def adds_clwb(dev):
+    """Whether the kernels for this device get the CLWB target feature (kernels/target.h): a PoCL
+    CPU device, on a CPU that has CLWB."""
+    return (POCL_PLATFORM in dev.platform.name and bool(dev.type & cl.device_type.CPU)
+            and "clwb" in _cpu_flags())
 
 
 @functools.lru_cache(maxsize=None)
@@ -229,12 +247,12 @@ def check_layout(ctx, queue):
                           f"host/records.py {want} on {describe(ctx.devices[0])}")
 
 
-def kernel_defines(scene, options, atomic64, cpu=False, relaxed=False):
+def kernel_defines(scene, options, atomic64, cpu=False, relaxed=False, clwb=False):
     """The one dict of -D defines that specialises the kernels to a scene and its options.
     With options.specialise off every feature is compiled in: light counts become kernel arguments
     (N_DISTANT = N_POINT = -1), specular and both AOVs on (their buffers are then written too).
     cpu: the device is a CPU (bound_split.cl: GROUP_COMPACT); relaxed: it has relaxed atomic loads
-    (has_relaxed_loads)."""
+    (has_relaxed_loads); clwb: build with the CLWB feature (adds_clwb)."""
     kinds = [light.kind for light in scene.lights]
     n_lit = kinds.count("distant") + kinds.count("point")
     used = set(int(m) for m in np.unique(scene.patch_material)) if len(scene.patch_material) else set()
@@ -252,6 +270,7 @@ def kernel_defines(scene, options, atomic64, cpu=False, relaxed=False):
         "GROUP_COMPACT": not cpu,
         "ZBUF_ATOMIC64": bool(atomic64),
         "ZBUF_RELAXED_LOAD": bool(relaxed),
+        "TARGET_CLWB": bool(clwb),
         "N_DISTANT": -1 if every else kinds.count("distant"),
         "N_POINT": -1 if every else kinds.count("point"),
         "HAS_SPECULAR": every or (n_lit > 0 and any(scene.materials[m].ks > 0 for m in used)),

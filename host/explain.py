@@ -105,6 +105,8 @@ def features(scene, options, defines, zreason):
         ("early z", "relaxed loads" if d.get("ZBUF_RELAXED_LOAD") else "atomic OR",
          "the device " + ("has" if d.get("ZBUF_RELAXED_LOAD") else "lacks") + " OpenCL C 3.0 device-scope atomics; "
          "leaves read the z-buffer that way (ZBUF_RELAXED_LOAD)"),
+        ("CLWB", onoff(d.get("TARGET_CLWB")), "PoCL on a CPU with CLWB: its kernel library's builtins are then "
+         "inlined (kernels/target.h, TARGET_CLWB)"),
         ("refine", onoff(d.get("REFINE", options.refine)), "--refine (REFINE)"),
         ("leaf size", f"{options.leaf_size:g} sample{'s' * (options.leaf_size != 1)}",
          f"a leaf writes at most {d.get('LEAF_SAMPLES', '?')} samples (LEAF_SIZE, LEAF_SAMPLES)"),
@@ -209,7 +211,8 @@ def explain(scene, options, source=False, cpp=None):
     import pyopencl as cl
     defines = devmod.kernel_defines(scene, options, atomic64,
                                     cpu=dev is None or bool(dev.type & cl.device_type.CPU),
-                                    relaxed=dev is not None and devmod.has_relaxed_loads(dev))
+                                    relaxed=dev is not None and devmod.has_relaxed_loads(dev),
+                                    clwb=dev is not None and devmod.adds_clwb(dev))
     build = {name: devmod.build_options(name, defines) for name in devmod.PROGRAM_DEFINES}
     info = {"scene": scene.path, "device": label,
             "features": [{"feature": f, "value": v, "why": w} for f, v, w in features(scene, options, defines, zreason)],

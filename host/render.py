@@ -149,7 +149,7 @@ def render(scene, options=None):
     t_build = time.perf_counter()
     ctx, queue = devmod.context_for(dev)
     defines = devmod.kernel_defines(scene, options, atomic64, cpu=bool(dev.type & cl.device_type.CPU),
-                                    relaxed=devmod.has_relaxed_loads(dev))
+                                    relaxed=devmod.has_relaxed_loads(dev), clwb=devmod.adds_clwb(dev))
     programs = {name: devmod.get_kernels(ctx, name, defines) for name in ("bound_split", "sample", "shade")}
     programs["atomic64"] = atomic64
     limit = devmod.kernel_work_group_limit(programs["bound_split"].bound_split, dev)

@@ -35,6 +35,7 @@
    convex hull of its projected control points, so their box holds the subpatch's screen image.
    A subpatch straddling the near plane is bounded by the part of its hull in front of the plane.
    Samples sit at (i + 0.5, j + 0.5) in sample units. */
+#include "target.h"
 #include "records.h"
 #include "bezier.h"
 #include "zbuffer.h"
@@ -720,3 +721,7 @@ __kernel void write_leaves(
     }
 #endif
 }
+
+#if TARGET_CLWB
+#pragma clang attribute pop
+#endif

@@ -4,6 +4,7 @@
 
    Compile-time constants: LEAF_SAMPLES (slots per chunk item, see bound_split.cl), ZBUF_ATOMIC64
    (see zbuffer.h). */
+#include "target.h"
 #include "records.h"
 #include "zbuffer.h"
 
@@ -51,3 +52,7 @@ __kernel void commit(
         }
     }
 }
+
+#if TARGET_CLWB
+#pragma clang attribute pop
+#endif

@@ -15,6 +15,7 @@
      AOV_NORMAL    0|1   write the unflipped world normal
      AOV_UV        0|1   write the piece index and the hit's (u, v) on it (the host maps them to
                          the patch and its (u, v) in float64: host/render.py) */
+#include "target.h"
 #include "records.h"
 #include "bezier.h"
 #include "zbuffer.h"
@@ -140,3 +141,7 @@ __kernel void shade(
     vstore3((float3)((float)r.patch, u, v), s, patch_uv);
 #endif
 }
+
+#if TARGET_CLWB
+#pragma clang attribute pop
+#endif

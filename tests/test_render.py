@@ -235,15 +235,17 @@ def test_group_compaction_gives_the_identical_image(teapot, monkeypatch):
     """bound_split's two ways of appending children and leaves (GROUP_COMPACT: per work-group, as
     GPUs get, or per work-item, as CPUs get), and early z's two ways of reading the z-buffer (an
     atomic OR of 0, or on OpenCL C 3.0 a relaxed atomic load) give the same frame: the z-buffer
-    keeps the least key."""
+    keeps the least key. So do kernels built with and without the CLWB feature (kernels/target.h:
+    PoCL then inlines its builtins)."""
     kw = dict(width=128, height=128, aovs=("uv", "normal"))
     cpu = _render(teapot, **kw)
     plain = patchcl.device.kernel_defines
-    monkeypatch.setattr(patchcl.device, "kernel_defines", lambda scene, options, atomic64, cpu=False, relaxed=False:
-                        plain(scene, options, atomic64, cpu=False, relaxed=False))
+    monkeypatch.setattr(patchcl.device, "kernel_defines", lambda scene, options, atomic64, cpu=False, relaxed=False,
+                        clwb=False: plain(scene, options, atomic64, cpu=False, relaxed=False, clwb=False))
     gpu = _render(teapot, **kw)
     assert cpu.stats.defines["GROUP_COMPACT"] is False and gpu.stats.defines["GROUP_COMPACT"] is True
-    assert gpu.stats.defines["ZBUF_RELAXED_LOAD"] is False
+    assert gpu.stats.defines["ZBUF_RELAXED_LOAD"] is False and gpu.stats.defines["TARGET_CLWB"] is False
+    assert cpu.stats.defines["TARGET_CLWB"] is patchcl.device.adds_clwb(patchcl.device.select_device(None))
     assert cpu.stats.defines["ZBUF_RELAXED_LOAD"] is patchcl.device.has_relaxed_loads(patchcl.device.select_device(None))
     for a, b in ((cpu.color, gpu.color), (cpu.z, gpu.z), (cpu.patch, gpu.patch), (cpu.uv, gpu.uv)):
         assert a.tobytes() == b.tobytes()

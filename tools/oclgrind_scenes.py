@@ -139,8 +139,8 @@ def render_case(name, device=None):
     if name not in GROUP_COMPACT_CASES:
         return patchcl.render(make(), patchcl.RenderOptions(device=device, **kw))
     plain = devmod.kernel_defines
-    devmod.kernel_defines = lambda scene, options, atomic64, cpu=False, relaxed=False: plain(
-        scene, options, atomic64, cpu=False, relaxed=relaxed)
+    devmod.kernel_defines = lambda scene, options, atomic64, cpu=False, relaxed=False, clwb=False: plain(
+        scene, options, atomic64, cpu=False, relaxed=relaxed, clwb=clwb)
     try:
         return patchcl.render(make(), patchcl.RenderOptions(device=device, **kw))
     finally:

@@ -1,0 +1,21 @@
+/* Target features for the whole kernel file, included first; the file ends with
+       #if TARGET_CLWB
+       #pragma clang attribute pop
+       #endif
+
+   Compile-time constants (host/device.py: adds_clwb):
+     TARGET_CLWB 0|1  1: every function is compiled with the CLWB feature. PoCL's "distro" kernel
+                      library for AVX-512 CPUs (the pip wheel's) is built for skylake-avx512, which
+                      has CLWB; LLVM 14 leaves it out of some CPUs that have it (rocketlake), and it
+                      inlines no function into one lacking the callee's features. Without it every
+                      builtin (fmax, fabs, select, the atomics) is a call, and PoCL vectorises no
+                      loop over work-items that holds a call: on this 2-core machine the frame took
+                      0.84x the time with it at 1024x1024 (bound_split 0.71x, shade 0.67x). The
+                      host sets it for PoCL CPU devices only, where the CPU has CLWB, so no
+                      instruction the CPU lacks can appear. */
+#ifndef PATCHCL_TARGET_H
+#define PATCHCL_TARGET_H
+#if TARGET_CLWB
+#pragma clang attribute push (__attribute__((target("clwb"))), apply_to = function)
+#endif
+#endif
