@@ -212,12 +212,33 @@ def subdivide(queue, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf_g,
                     kernel.set_arg(arg + 1, u32(k))
                     stats.events.append((kernel.function_name, cl.enqueue_nd_range_kernel(queue, kernel, (gsize,), (wg,))))
 
+    def compact(current):
+        """Move every segment, and the one being processed, down over the holes below them;
+        returns the current one's new offset."""
+        end = 0
+        for i, (off, n, lev) in enumerate(segments + [current]):
+            gap = off - end
+            for done in range(0, n if gap else 0, max(gap, 1)):
+                piece = min(gap, n - done)   # pieces that do not overlap their destination
+                stats.events.append(("compact", cl.enqueue_copy(
+                    queue, pool_g, pool_g, byte_count=piece * item,
+                    src_offset=(off + done) * item, dst_offset=(end + done) * item)))
+            if i < len(segments):
+                segments[i] = (end, n, lev)
+            off, end = end, end + n
+        return off
+
     next_report = time.monotonic()
-    segments = [(0, n_roots, 0)]  # (offset, count, level); the last one ends at the pool top
+    # (offset, count, level); the last one ends at the pool top. A chunk's children go on top of it
+    # and the chunk's place stays a hole below them until the pool would overflow; then every
+    # segment moves down (compact). A copy per chunk cost about 0.15 ms of idle device.
+    segments = [(0, n_roots, 0)]
     while segments:
         off, n, level = segments.pop()
-        top = off + n
         k = min(n, max_chunk)
+        if off + n + 2 * k > capacity:
+            off = compact((off, n, level))
+        top = off + n
         if top + 2 * k > capacity:
             raise RuntimeError(f"internal error: the chunk schedule overran the pool at level {level}")
         first = top - k
@@ -251,18 +272,13 @@ def subdivide(queue, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf_g,
         if options.progress and (time.monotonic() >= next_report or not segments and not children):
             next_report = time.monotonic() + PROGRESS_SECONDS
             print(f"patchcl: {sum(stats.items_per_level)} subpatches examined, level {level}, "
-                  f"{top - k + children} live, {stats.chunks} chunks", file=sys.stderr)
+                  f"{sum(c for _, c, _ in segments) + n - k + children} live, {stats.chunks} chunks",
+                  file=sys.stderr)
 
-        # Move the children down over the consumed chunk, in pieces that do not overlap.
-        for done in range(0, children, k):
-            piece = min(k, children - done)
-            stats.events.append(("compact", cl.enqueue_copy(
-                queue, pool_g, pool_g, byte_count=piece * item,
-                src_offset=(top + done) * item, dst_offset=(first + done) * item)))
         if n > k:
             segments.append((off, n - k, level))
         if children:
-            segments.append((first, children, level + 1))
+            segments.append((top, children, level + 1))
 
     if listed:
         write_listed(listed)
