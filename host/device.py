@@ -24,7 +24,7 @@ POCL_PLATFORM = "Portable Computing Language"
 PROGRAM_DEFINES = {
     "layout": (),
     "bound_split": ("MAX_LEVEL", "MAX_EYE_SPLITS", "STALL_LEVEL", "LEAF_SIZE", "LEAF_CATMULL", "LEAF_SAMPLES", "REFINE",
-                    "REFINE_TOL", "SUBDIVISION", "GROUP_COMPACT", "ZBUF_ATOMIC64", "ZBUF_RELAXED_LOAD", "TARGET_CLWB"),
+                    "REFINE_TOL", "SUBDIVISION", "GROUP_COMPACT", "ZBUF_ATOMIC64", "ZBUF_RELAXED_LOAD", "TARGET_CLWB", "OWNED_TILES", "SORT_TILE"),
     "sample": ("LEAF_SAMPLES", "ZBUF_ATOMIC64", "TARGET_CLWB"),
     "shade": ("TARGET_CLWB", "ZBUF_ATOMIC64", "N_DISTANT", "N_POINT", "HAS_SPECULAR", "TWO_SIDED", "AOV_NORMAL", "AOV_UV"),
 }
@@ -33,6 +33,10 @@ PROGRAM_DEFINES = {
 # From this subdivision level on, bound_split.cl checks that bounds still shrink (see there); the
 # teapot at 4096x4096 needs 23 levels, so normal scenes never pay for the check.
 STALL_LEVEL = 24
+
+# The leaf list is sorted by screen tiles of this side (kernels/bound_split.cl: leaf_key); write_tiles
+# needs a leaf's box, at most options.MAX_LEAF_SIZE + 1 = 17 samples a side, to fit in one.
+SORT_TILE = 32
 
 # With refine on, a sample is a hit where Newton's residual is at most this many samples.
 REFINE_TOL = 1e-3
@@ -251,7 +255,7 @@ def kernel_defines(scene, options, atomic64, cpu=False, relaxed=False, clwb=Fals
     """The one dict of -D defines that specialises the kernels to a scene and its options.
     With options.specialise off every feature is compiled in: light counts become kernel arguments
     (N_DISTANT = N_POINT = -1), specular and both AOVs on (their buffers are then written too).
-    cpu: the device is a CPU (bound_split.cl: GROUP_COMPACT); relaxed: it has relaxed atomic loads
+    cpu: the device is a CPU (bound_split.cl: GROUP_COMPACT, OWNED_TILES); relaxed: it has relaxed atomic loads
     (has_relaxed_loads); clwb: build with the CLWB feature (adds_clwb)."""
     kinds = [light.kind for light in scene.lights]
     n_lit = kinds.count("distant") + kinds.count("point")
@@ -268,6 +272,8 @@ def kernel_defines(scene, options, atomic64, cpu=False, relaxed=False, clwb=Fals
         "REFINE_TOL": REFINE_TOL,
         "SUBDIVISION": SUBDIVISION_FORMS.index(options.subdivision),
         "GROUP_COMPACT": not cpu,
+        "OWNED_TILES": bool(cpu),
+        "SORT_TILE": SORT_TILE,
         "ZBUF_ATOMIC64": bool(atomic64),
         "ZBUF_RELAXED_LOAD": bool(relaxed),
         "TARGET_CLWB": bool(clwb),

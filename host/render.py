@@ -152,6 +152,8 @@ def render(scene, options=None):
                                     relaxed=devmod.has_relaxed_loads(dev), clwb=devmod.adds_clwb(dev))
     programs = {name: devmod.get_kernels(ctx, name, defines) for name in ("bound_split", "sample", "shade")}
     programs["atomic64"] = atomic64
+    programs["owned_tiles"] = defines["OWNED_TILES"]
+    programs["sort_tile"] = defines["SORT_TILE"]
     limit = devmod.kernel_work_group_limit(programs["bound_split"].bound_split, dev)
     if options.work_group_size > limit:
         raise RenderError(f"work_group_size {options.work_group_size}: the subdivision kernel allows at most "

@@ -30,6 +30,7 @@ MIN_BUDGET_ITEMS = 4096  # the smallest pool worth launching kernels for
 POOL_MEMORY_FRACTION = 0.4  # of the device's global memory at most (the frame buffers take up to 0.5)
 LEAF_LIST_CHUNKS = 4  # the leaf list holds this many chunks' worth of leaves between sorts
 LEAF_CHUNK = 8192  # write_leaves takes at most this many leaves a launch (their slots: 76 MB at t = 16)
+TILE_GROUP = 1  # write_tiles work-items per group: a colour has a few hundred tiles, of uneven work
 LEAF_BYTES = LEAF_RECORD.itemsize + 12  # a listed leaf, its sort key (8 bytes) and its place in the order
 
 
@@ -110,7 +111,21 @@ def schedule(budget_bytes, max_alloc, n_patches, max_level, slots_per_item=1):
     capacity = int(budget_bytes) * depth // (WORK_ITEM.itemsize * depth + chunk_item_bytes(slots_per_item))
     capacity = min(capacity, max_alloc // WORK_ITEM.itemsize, 2**31)
     chunk = (capacity - n_patches) // depth
-    return capacity, min(chunk, max_alloc // slot_bytes, max_alloc // (LEAF_LIST_CHUNKS * LEAF_RECORD.itemsize))
+    return capacity, min(chunk, max_alloc // max(slot_bytes, 1), max_alloc // (LEAF_LIST_CHUNKS * LEAF_RECORD.itemsize))
+
+
+def compaction(segments):
+    """The pool's segments [(offset, count, level)], in order, moved down over the holes between
+    them: (the moved segments, [(source, destination, count)] copies, in order, none overlapping
+    its destination, as clEnqueueCopyBuffer requires)."""
+    moved, moves, end = [], [], 0
+    for off, n, level in segments:
+        gap = off - end
+        for done in range(0, n if gap else 0, max(gap, 1)):
+            moves.append((off + done, end + done, min(gap, n - done)))
+        moved.append((end, n, level))
+        end += n
+    return moved, moves
 
 
 def subdivide(queue, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf_g, zrec_g, options):
@@ -120,7 +135,8 @@ def subdivide(queue, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf_g,
     Returns SubdivisionStats. Raises BudgetError if the budget holds less than the work needs."""
     ctx = queue.context
     stats = SubdivisionStats(bytes_budget=int(options.budget_mib * 2**20))
-    slots_per_item = leaf_samples(options.leaf_size)
+    owned = programs["owned_tiles"]  # write_tiles: no slots, no commit (bound_split.cl: OWNED_TILES)
+    slots_per_item = 0 if owned else leaf_samples(options.leaf_size)
     # The pool within a share of the device's memory too, next to the frame buffers.
     memory_cap = int(POOL_MEMORY_FRACTION * ctx.devices[0].global_mem_size)
     capped = memory_cap < stats.bytes_budget
@@ -150,8 +166,11 @@ def subdivide(queue, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf_g,
     mf = cl.mem_flags
     pool_g = scratch_buffer(ctx, "pool", capacity * WORK_ITEM.itemsize)
     slot_bytes = slots_per_item * LEAF_SLOT.itemsize
-    slots_cap = 1  # grown as leaf chunks need, up to LEAF_CHUNK
-    slots_g = scratch_buffer(ctx, "slots", slots_cap * slot_bytes)
+    slots_cap = 0  # grown as leaf chunks need, up to LEAF_CHUNK
+    slots_g = None
+    tile = programs["sort_tile"]   # the side of the tiles the leaf list is sorted by
+    tiles_x = -(-ws // tile)
+    tiles_g = scratch_buffer(ctx, "tile_ranges", 8 * tiles_x * -(-hs // tile)) if owned else None
     appended_g = cl.Buffer(ctx, mf.READ_WRITE, 8)  # children appended so far, leaves listed (bound_split.cl)
     cl.enqueue_fill_buffer(queue, appended_g, np.uint32(0), 0, 8)
     leaf_cap = LEAF_LIST_CHUNKS * max_chunk
@@ -166,9 +185,12 @@ def subdivide(queue, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf_g,
     stats.events.append(("upload", cl.enqueue_copy(queue, pool_g, roots)))
 
     bound_split = programs["bound_split"].bound_split
-    write_leaves = programs["bound_split"].write_leaves
-    commit = programs["sample"].commit
-    payload_min = None if programs["atomic64"] else programs["sample"].payload_min
+    if owned:
+        write_tiles = programs["bound_split"].write_tiles
+    else:
+        write_leaves = programs["bound_split"].write_leaves
+        commit = programs["sample"].commit
+        payload_min = None if programs["atomic64"] else programs["sample"].payload_min
     wg = options.work_group_size
     item = WORK_ITEM.itemsize
     counters = np.zeros(2, dtype=np.uint32)
@@ -180,11 +202,15 @@ def subdivide(queue, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf_g,
 
     def set_leaf_args():
         """The leaf kernels' arguments for the frame: set while the first chunk runs."""
-        write_leaves.set_args(clip_g, leaves_g, order_g, u32(0), u32(0), slots_g, zbuf_g, stats_g, u32(ws),
+        if owned:
+            write_tiles.set_args(clip_g, leaves_g, order_g, tiles_g, u32(0), u32(0), zrec_g, zbuf_g, stats_g,
+                                 u32(ws), u32(hs), np.float32(near), world_g)
+            return
+        write_leaves.set_args(clip_g, leaves_g, order_g, u32(0), u32(0), None, zbuf_g, stats_g, u32(ws),
                               u32(hs), np.float32(near), world_g)
-        commit.set_args(leaves_g, order_g, u32(0), u32(0), slots_g, zbuf_g, zrec_g)
+        commit.set_args(leaves_g, order_g, u32(0), u32(0), None, zbuf_g, zrec_g)
         if payload_min is not None:
-            payload_min.set_args(leaves_g, order_g, u32(0), u32(0), slots_g, zbuf_g)
+            payload_min.set_args(leaves_g, order_g, u32(0), u32(0), None, zbuf_g)
 
     def write_listed(n):
         """Sort the n listed leaves by tile, nearest first in each (bound_split.cl: leaf_key), and write
@@ -194,14 +220,18 @@ def subdivide(queue, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf_g,
         cl.enqueue_copy(queue, keys, keys_g)
         # Any order of equal keys gives the same frame; numpy's default argsort took 0.24x the
         # time of its stable one here (17,000 keys: 0.28 ms).
-        cl.enqueue_copy(queue, order_g, np.argsort(keys).astype(np.uint32))
+        order = np.argsort(keys).astype(np.uint32)
+        cl.enqueue_copy(queue, order_g, order)
         cl.enqueue_fill_buffer(queue, appended_g, np.uint32(0), 4, 4)
         stats.leaf_sorts += 1
+        if owned:
+            write_tiles_of(keys[order] >> np.uint64(32))
+            return
         step = min(max_chunk, LEAF_CHUNK)
         for first in range(0, n, step):
             k = min(step, n - first)
             if k > slots_cap:
-                slots_cap = min(step, max(k, 2 * slots_cap))
+                slots_cap = min(step, max(k, 2 * slots_cap, 1))
                 slots_g = scratch_buffer(ctx, "slots", slots_cap * slot_bytes)
                 for kernel, arg in ((write_leaves, 5), (commit, 4)) + (((payload_min, 4),) if payload_min else ()):
                     kernel.set_arg(arg, slots_g)
@@ -212,21 +242,34 @@ def subdivide(queue, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf_g,
                     kernel.set_arg(arg + 1, u32(k))
                     stats.events.append((kernel.function_name, cl.enqueue_nd_range_kernel(queue, kernel, (gsize,), (wg,))))
 
+    def write_tiles_of(tile):
+        """write_tiles over the sorted leaves (tile: each one's tile), the tiles of each colour
+        (tx % 2, ty % 2) in one launch."""
+        n = len(tile)
+        starts = np.flatnonzero(np.r_[True, tile[1:] != tile[:-1]])
+        ids = tile[starts].astype(np.int64)
+        colour = (ids % tiles_x & 1) | (ids // tiles_x & 1) << 1
+        by_colour = np.argsort(colour, kind="stable")
+        ranges = np.stack([starts, np.diff(np.r_[starts, n])], axis=1)[by_colour].astype(np.uint32)
+        cl.enqueue_copy(queue, tiles_g, ranges, is_blocking=False)
+        first = 0
+        for count in np.bincount(colour, minlength=4):
+            if count:
+                write_tiles.set_arg(4, u32(first))
+                write_tiles.set_arg(5, u32(count))
+                stats.events.append(("write_tiles", cl.enqueue_nd_range_kernel(
+                    queue, write_tiles, (_round_up(int(count), TILE_GROUP),), (TILE_GROUP,))))
+            first += int(count)
+
     def compact(current):
         """Move every segment, and the one being processed, down over the holes below them;
         returns the current one's new offset."""
-        end = 0
-        for i, (off, n, lev) in enumerate(segments + [current]):
-            gap = off - end
-            for done in range(0, n if gap else 0, max(gap, 1)):
-                piece = min(gap, n - done)   # pieces that do not overlap their destination
-                stats.events.append(("compact", cl.enqueue_copy(
-                    queue, pool_g, pool_g, byte_count=piece * item,
-                    src_offset=(off + done) * item, dst_offset=(end + done) * item)))
-            if i < len(segments):
-                segments[i] = (end, n, lev)
-            off, end = end, end + n
-        return off
+        moved, moves = compaction(segments + [current])
+        for src, dst, count in moves:
+            stats.events.append(("compact", cl.enqueue_copy(queue, pool_g, pool_g, byte_count=count * item,
+                                                            src_offset=src * item, dst_offset=dst * item)))
+        segments[:] = moved[:-1]
+        return moved[-1][0]
 
     next_report = time.monotonic()
     # (offset, count, level); the last one ends at the pool top. A chunk's children go on top of it

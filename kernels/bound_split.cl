@@ -29,6 +29,11 @@
                            (CPUs, where barriers cost more than 2 cores contending: 15% of
                            bound_split on PoCL). The frames are the same: the z-buffer keeps the
                            least key whatever order the children are appended in.
+     OWNED_TILES     0|1   1: write_tiles, one work-item per screen tile and no atomics (CPUs, where
+                           a few hundred work-items keep the cores busy); 0: write_leaves, one
+                           work-item per leaf with atomic z-buffer writes, and commit (GPUs)
+     SORT_TILE       uint  the side of the screen tiles the leaf list is sorted by (leaf_key); at
+                           least a leaf box's side, MAX_LEAF_SIZE + 1 samples (host/device.py)
      ZBUF_ATOMIC64   0|1   see zbuffer.h
 
    The bound: with every control point in front of the near plane (w > near) the patch lies in the
@@ -426,13 +431,36 @@ inline void world_normal8(const float du[3][12], const float dv[3][12], lanes u,
     for (int c = 0; c < 3; ++c) n[c] *= k;
 }
 
-/* Write a leaf's samples into the z-buffer, and into its slots those not already behind a nearer
-   key; counts the samples written, rejected and (REFINE) occluded. */
+/* What write_leaf writes beside the keys: with OWNED_TILES the hit records of the samples it wins
+   (no other work-item writes them meanwhile); else its slots, for commit. */
+#if OWNED_TILES
+typedef hit_record leaf_out;
+#else
+typedef leaf_slot leaf_out;
+#endif
+
+/* One sample's key (depth bits, payload) and, if it goes in, its hit record (OWNED_TILES) or slot;
+   n counts the slots. */
+inline void write_sample(__global ulong* zbuf, __global leaf_out* out, uint* n, work_item it, item_rect rect,
+                         uint payload, uint sample, uint depth_bits, float s, float t, float nx, float ny, float nz)
+{
+#if OWNED_TILES
+    if (zbuffer_write_owned(zbuf, sample, depth_bits, payload))
+        out[sample] = hit_at(it, rect, s, t, nx, ny, nz);
+#else
+    if (zbuffer_write(zbuf, sample, depth_bits, payload))
+        out[(*n)++] = (leaf_slot){sample, depth_bits, s, t, {nx, ny, nz}, 0u};
+#endif
+}
+
+/* Write a leaf's samples into the z-buffer, and those not already behind a nearer key into its
+   out (leaf_out); counts the samples written, rejected and (REFINE) occluded. */
 inline void write_leaf(const float X[16], const float Y[16], const float W[16], sample_box box,
                        work_item it, __global const world_patch* world, uint ws, float near, __global ulong* zbuf,
-                       __global leaf_slot* slots, uint* written, uint* rejected, uint* occluded, float* max_err)
+                       __global leaf_out* out, uint* written, uint* rejected, uint* occluded, float* max_err)
 {
     uint payload = item_hash(it.patch, it.u0, it.v0, it.levels);
+    item_rect rect = rect_of(it);
     uint lu = LEVEL_U(it.levels), lv = LEVEL_V(it.levels);
     int count = min(box.ni * box.nj, (int)LEAF_SAMPLES);  /* the host sizes LEAF_SAMPLES to hold every leaf */
     uint n = 0u;
@@ -501,8 +529,7 @@ inline void write_leaf(const float X[16], const float Y[16], const float W[16], 
         t = clamp(t, 0.0f, 1.0f);
         /* The hit's (u, v) on the patch, as commit records it, and the normal there. */
         lanes nw[3];
-        world_normal8(du, dv, ldexp((float)it.u0, -(int)lu) + s * ldexp(1.0f, -(int)lu),
-                      ldexp((float)it.v0, -(int)lv) + t * ldexp(1.0f, -(int)lv), nw);
+        world_normal8(du, dv, rect.u0 + s * rect.su, rect.v0 + t * rect.sv, nw);
         lanes nx = nw[0], ny = nw[1], nz = nw[2];
         float S[8], T[8], D[8], E[8], NX[8], NY[8], NZ[8];
         int H[8];
@@ -524,11 +551,9 @@ inline void write_leaf(const float X[16], const float Y[16], const float W[16], 
                 ++*rejected;
                 continue;
             }
-            leaf_slot slot = {I[l], as_uint(D[l]), S[l], T[l], {NX[l], NY[l], NZ[l]}, 0u};
             *max_err = fmax(*max_err, E[l]);
             ++*written;
-            if (zbuffer_write(zbuf, slot.sample, slot.depth_bits, payload))
-                slots[n++] = slot;
+            write_sample(zbuf, out, &n, it, rect, payload, I[l], as_uint(D[l]), S[l], T[l], NX[l], NY[l], NZ[l]);
         }
     }
 #else
@@ -541,15 +566,15 @@ inline void write_leaf(const float X[16], const float Y[16], const float W[16], 
         int a = k % box.ni, b = k / box.ni;
         uint i = (uint)(box.i0 + a), j = (uint)(box.j0 + b);
         float sx = (float)i + 0.5f, sy = (float)j + 0.5f;
-        leaf_slot slot = {j * ws + i, depth_bits, 0.5f, 0.5f, {0.0f, 0.0f, 0.0f}, 0u};
         *max_err = fmax(*max_err, wc > near ? hypot(xc - sx, yc - sy) : INFINITY);
         ++*written;
-        if (zbuffer_write(zbuf, slot.sample, slot.depth_bits, payload))
-            slots[n++] = slot;
+        write_sample(zbuf, out, &n, it, rect, payload, j * ws + i, depth_bits, 0.5f, 0.5f, 0.0f, 0.0f, 0.0f);
     }
 #endif
+#if !OWNED_TILES
     if (n < LEAF_SAMPLES)
-        slots[n].sample = NO_SAMPLE;
+        out[n].sample = NO_SAMPLE;
+#endif
 }
 
 /* The two children of a split item. */
@@ -572,8 +597,6 @@ inline void children(work_item it, int cls, int along_u, work_item* a, work_item
    (early z), and tile by tile, so that consecutive leaves touch the same z-buffer lines: against
    one front-to-back order over the frame, write_leaves took 0.71x and commit 0.69x at 1024x1024
    (the frame 0.84x; tiles of 16 or 64 gained less: 0.94x, 0.95x). */
-#define SORT_TILE 32
-
 inline ulong leaf_key(const float W[16], sample_box box, uint ws)
 {
     float w = W[0];
@@ -672,10 +695,62 @@ __kernel void bound_split(
 #endif
 }
 
+/* Leaf k of the sorted list: its control points again, then write_leaf. */
+inline void write_listed(__global const clip_patch* patches, __global const leaf_record* leaves, uint k,
+                         __global const world_patch* world, uint ws, float near, __global ulong* zbuf,
+                         __global leaf_out* out, uint* n, uint* rejected, uint* occluded, float* max_err)
+{
+    leaf_record r = leaves[k];
+    work_item it = r.item;
+    float X[16], Y[16], W[16];
+    subpatch(patches + it.patch, it.u0, LEVEL_U(it.levels), it.v0, LEVEL_V(it.levels), X, Y, W);
+    sample_box box = {r.i0, r.j0, r.ni, r.nj, r.folds, r.k2};
+    write_leaf(X, Y, W, box, it, world + it.patch, ws, near, zbuf, out, n, rejected, occluded, max_err);
+}
+
+/* A work-item's counts into the statistics (GROUP_COMPACT: through local memory). */
+#define ADD_LEAF_STATS(n, rejected, occluded, max_err)                                    \
+    do {                                                                                  \
+        if (n) atomic_add(counters + STAT_SAMPLES, n);                                    \
+        if (rejected) atomic_add(counters + STAT_REJECTED, rejected);                     \
+        if (occluded) atomic_add(counters + STAT_OCCLUDED, occluded);                     \
+        if (n) atomic_max(counters + STAT_MAX_ERROR, as_uint(max_err));                   \
+    } while (0)
+
+#if OWNED_TILES
+/* One work-item per screen tile of one colour: tiles (tx, ty) with the same tx % 2 and ty % 2. A
+   leaf's box (at most MAX_LEAF_SIZE + 1 <= SORT_TILE samples a side) starts in its tile (leaf_key),
+   so it reaches only into the tiles right of and below it, and no two work-items of a launch touch
+   the same sample: the keys need no atomics, and each sample the leaf wins gets its hit record at
+   once (no slots, no commit). The host launches the four colours one after the other. */
+__kernel void write_tiles(
+    __global const clip_patch* patches,  /* in: every patch, raster-homogeneous */
+    __global const leaf_record* leaves,  /* in: the leaf list */
+    __global const uint* order,          /* in: the leaves sorted by tile, nearest first in each */
+    __global const uint2* tiles,         /* in: (first, count) in order of each tile, by colour */
+    uint first_tile, uint n_tiles,       /* this launch's tiles: [first_tile, first_tile + n_tiles) */
+    __global hit_record* zrec,           /* out: the hit record of each sample a leaf wins */
+    __global ulong* zbuf,                /* in/out: the z-buffer, ws * hs keys */
+    __global uint* stats,                /* in/out: NSTATS counters */
+    uint ws, uint hs,                    /* sample grid */
+    float near,
+    __global const world_patch* world)   /* in: every patch, world axes, eye at the origin (normals) */
+{
+    uint i = get_global_id(0);
+    if (i >= n_tiles) return;
+    uint2 tile = tiles[first_tile + i];
+    uint n = 0u, rejected = 0u, occluded = 0u;
+    float max_err = 0.0f;
+    for (uint k = tile.x; k < tile.x + tile.y; ++k)
+        write_listed(patches, leaves, order[k], world, ws, near, zbuf, zrec, &n, &rejected, &occluded, &max_err);
+    __global uint* counters = stats;
+    ADD_LEAF_STATS(n, rejected, occluded, max_err);
+}
+#else
 __kernel void write_leaves(
     __global const clip_patch* patches,  /* in: every patch, raster-homogeneous */
     __global const leaf_record* leaves,  /* in: the leaf list */
-    __global const uint* order,          /* in: leaves[order[first + i]], i < count: nearest first */
+    __global const uint* order,          /* in: leaves[order[first + i]], i < count: sorted by tile */
     uint first, uint count,
     __global leaf_slot* slots,           /* out: slots[LEAF_SAMPLES * i ...]: what leaf first + i wrote */
     __global ulong* zbuf,                /* in/out: the z-buffer, ws * hs keys */
@@ -691,27 +766,16 @@ __kernel void write_leaves(
     if (lid == 0)
         for (int k = STAT_SAMPLES; k < NSTATS; ++k) lstats[k] = 0u;
     barrier(CLK_LOCAL_MEM_FENCE);
+    __local uint* counters = lstats;
+#else
+    __global uint* counters = stats;
 #endif
     uint n = 0u, rejected = 0u, occluded = 0u;
     float max_err = 0.0f;
-    if (i < count) {
-        leaf_record r = leaves[order[first + i]];
-        work_item it = r.item;
-        float X[16], Y[16], W[16];
-        subpatch(patches + it.patch, it.u0, LEVEL_U(it.levels), it.v0, LEVEL_V(it.levels), X, Y, W);
-        sample_box box = {r.i0, r.j0, r.ni, r.nj, r.folds, r.k2};
-        write_leaf(X, Y, W, box, it, world + it.patch, ws, near, zbuf, slots + (size_t)LEAF_SAMPLES * i,
-                   &n, &rejected, &occluded, &max_err);
-    }
-#if !GROUP_COMPACT
-    __global uint* counters = stats;
-#else
-    __local uint* counters = lstats;
-#endif
-    if (n) atomic_add(counters + STAT_SAMPLES, n);
-    if (rejected) atomic_add(counters + STAT_REJECTED, rejected);
-    if (occluded) atomic_add(counters + STAT_OCCLUDED, occluded);
-    if (n) atomic_max(counters + STAT_MAX_ERROR, as_uint(max_err));
+    if (i < count)
+        write_listed(patches, leaves, order[first + i], world, ws, near, zbuf, slots + (size_t)LEAF_SAMPLES * i,
+                     &n, &rejected, &occluded, &max_err);
+    ADD_LEAF_STATS(n, rejected, occluded, max_err);
 #if GROUP_COMPACT
     barrier(CLK_LOCAL_MEM_FENCE);
     if (lid == 0) {
@@ -721,6 +785,7 @@ __kernel void write_leaves(
     }
 #endif
 }
+#endif
 
 #if TARGET_CLWB
 #pragma clang attribute pop

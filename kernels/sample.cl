@@ -39,17 +39,11 @@ __kernel void commit(
     if (mine->sample == NO_SAMPLE) return;
     work_item it = leaves[order[first + i]].item;
     uint payload = item_hash(it.patch, it.u0, it.v0, it.levels);
-    /* u = (u0 + s) 2^-lu, from two exact terms, rounded once (a product with a power of two is
-       ldexp's result; PoCL's ldexp is a call: commit took 2.1x as long with it at 1024x1024) */
-    float su = ldexp(1.0f, -(int)LEVEL_U(it.levels)), sv = ldexp(1.0f, -(int)LEVEL_V(it.levels));
-    float u0 = (float)it.u0 * su, v0 = (float)it.v0 * sv;
+    item_rect rect = rect_of(it);
     for (uint k = 0; k < LEAF_SAMPLES && mine[k].sample != NO_SAMPLE; ++k) {
         leaf_slot slot = mine[k];
-        if (zbuf[slot.sample] == zkey(slot.depth_bits, payload)) {
-            hit_record r = {it.patch, u0 + slot.s * su, v0 + slot.t * sv, it.levels,
-                            {slot.normal[0], slot.normal[1], slot.normal[2]}, 0u};
-            zrec[slot.sample] = r;
-        }
+        if (zbuf[slot.sample] == zkey(slot.depth_bits, payload))
+            zrec[slot.sample] = hit_at(it, rect, slot.s, slot.t, slot.normal[0], slot.normal[1], slot.normal[2]);
     }
 }
 

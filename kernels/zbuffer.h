@@ -5,6 +5,8 @@
    An empty sample holds ZBUF_EMPTY (above every key, since depths are finite and positive).
 
    Compile-time constants:
+     OWNED_TILES    0|1  1: each sample is written by one work-item at a time (bound_split.cl:
+                         write_tiles), so plain loads and stores keep the least key; 0: atomics
      ZBUF_RELAXED_LOAD 0|1  see zbuffer_depth_bits (host/device.py: has_relaxed_loads)
      ZBUF_ATOMIC64  0|1  1: one 64-bit atom_min per write (cl_khr_int64_extended_atomics).
                          0: devices without it. 32-bit atomic_min on the depth word; a write that
@@ -24,6 +26,17 @@
 inline ulong zkey(uint depth_bits, uint payload)
 {
     return ((ulong)depth_bits << 32) | (ulong)payload;
+}
+
+/* Writes the key where it is less than the sample's (a plain compare and store: the caller owns the
+   sample, OWNED_TILES); returns whether it did. */
+inline int zbuffer_write_owned(__global ulong* zbuf, uint s, uint depth_bits, uint payload)
+{
+    ulong key = zkey(depth_bits, payload);
+    if (!(key < zbuf[s]))
+        return 0;
+    zbuf[s] = key;
+    return 1;
 }
 
 /* Returns 0 where the sample already held a nearer key: the writer cannot be its winner (keys only
@@ -49,7 +62,9 @@ inline int zbuffer_write(__global ulong* zbuf, uint s, uint depth_bits, uint pay
    load against the OR on PoCL, 1024x1024). */
 inline uint zbuffer_depth_bits(__global ulong* zbuf, uint s)
 {
-#if ZBUF_RELAXED_LOAD && ZBUF_ATOMIC64
+#if OWNED_TILES
+    return (uint)(zbuf[s] >> 32);
+#elif ZBUF_RELAXED_LOAD && ZBUF_ATOMIC64
     return (uint)(atomic_load_explicit((volatile __global atomic_ulong*)(zbuf + s), memory_order_relaxed,
                                        memory_scope_device) >> 32);
 #elif ZBUF_RELAXED_LOAD
@@ -60,6 +75,23 @@ inline uint zbuffer_depth_bits(__global ulong* zbuf, uint s)
 #else
     return atomic_or((__global uint*)zbuf + 2 * s + 1, 0u);
 #endif
+}
+
+/* A subpatch's parameter rectangle on its patch, [u0, u0 + su] x [v0, v0 + sv], and the hit record
+   of its point (s, t) ([0, 1]^2 is the subpatch) with the normal n. u = (u0 + s) 2^-lu from two
+   exact terms, rounded once (a product with a power of two is ldexp's result; PoCL's ldexp is a
+   call: commit took 2.1x as long with it per sample at 1024x1024). */
+typedef struct { float u0, v0, su, sv; } item_rect;
+
+inline item_rect rect_of(work_item it)
+{
+    float su = ldexp(1.0f, -(int)LEVEL_U(it.levels)), sv = ldexp(1.0f, -(int)LEVEL_V(it.levels));
+    return (item_rect){(float)it.u0 * su, (float)it.v0 * sv, su, sv};
+}
+
+inline hit_record hit_at(work_item it, item_rect r, float s, float t, float nx, float ny, float nz)
+{
+    return (hit_record){it.patch, r.u0 + s * r.su, r.v0 + t * r.sv, it.levels, {nx, ny, nz}, 0u};
 }
 
 /* A 32-bit hash of a subpatch's identity: the z-buffer payload that breaks depth ties, the same

@@ -251,9 +251,56 @@ def test_group_compaction_gives_the_identical_image(teapot, monkeypatch):
         assert a.tobytes() == b.tobytes()
 
 
-def test_tiny_budget_gives_the_identical_image(teapot):
+def test_owned_tiles_give_the_identical_image(teapot, monkeypatch):
+    """write_tiles (one work-item per tile, plain z-buffer writes, four launches of tiles two
+    apart) gives the frame of write_leaves' atomics, also with tiles as small as a leaf's box allows
+    (leaf size 2.5: boxes of 3x3 samples, tiles of 4: 2,500 tiles at 200x200)."""
+    plain = patchcl.device.kernel_defines
+    kw = dict(width=200, height=200, aovs=("uv", "normal"), leaf_size=2.5)
+    for tile in (32, 4):
+        frames = {}
+        for owned in (True, False):
+            monkeypatch.setattr(patchcl.device, "kernel_defines", lambda *a, **k: {
+                **plain(*a, **k), "OWNED_TILES": owned, "SORT_TILE": tile})
+            frames[owned] = _render(teapot, **kw)
+        assert frames[True].stats.launches["write_tiles"] == 4 and "commit" in frames[False].stats.launches
+        for a, b in ((frames[True].color, frames[False].color), (frames[True].z, frames[False].z),
+                     (frames[True].patch, frames[False].patch), (frames[True].uv, frames[False].uv),
+                     (frames[True].normal, frames[False].normal)):
+            assert a.tobytes() == b.tobytes(), tile
+
+
+def test_compaction_moves_segments_over_the_holes():
+    """subdivide.compaction: the copies close every hole, keep each segment's items in order, and
+    none overlaps its destination (clEnqueueCopyBuffer's rule), on random layouts."""
+    rng = np.random.default_rng(7)
+    for _ in range(200):
+        segments, at = [], 0
+        for level in range(rng.integers(1, 8)):
+            at += int(rng.integers(0, 40))                    # a hole, or none
+            n = int(rng.integers(1, 60))
+            segments.append((at, n, level))
+            at += n
+        pool = np.arange(at + 1)
+        want = np.concatenate([pool[o:o + n] for o, n, _ in segments])
+        moved, moves = patchcl.subdivide.compaction(segments)
+        for src, dst, count in moves:
+            assert src >= dst + count or src + count <= dst
+            pool[dst:dst + count] = pool[src:src + count].copy()
+        assert [(n, lev) for _, n, lev in moved] == [(n, lev) for _, n, lev in segments]
+        assert moved[0][0] == 0 and all(a[0] + a[1] == b[0] for a, b in zip(moved, moved[1:]))
+        assert np.array_equal(np.concatenate([pool[o:o + n] for o, n, _ in moved]), want)
+
+
+@pytest.mark.parametrize("owned, budget_mib", [(True, 0.15), (False, 1.0)])
+def test_tiny_budget_gives_the_identical_image(teapot, monkeypatch, owned, budget_mib):
+    """Both ways of writing leaves (write_tiles, CPUs; write_leaves and commit in pieces, GPUs),
+    with a worklist budget that forces many chunks and several sorts of the leaf list."""
+    plain = patchcl.device.kernel_defines
+    monkeypatch.setattr(patchcl.device, "kernel_defines", lambda *a, **kw: {**plain(*a, **kw), "OWNED_TILES": owned})
     big = _render(teapot, width=200, height=200, aovs=("uv",))
-    small = _render(teapot, width=200, height=200, aovs=("uv",), budget_mib=1.0)
+    small = _render(teapot, width=200, height=200, aovs=("uv",), budget_mib=budget_mib)
+    assert ("write_tiles" in small.stats.launches) is owned and ("commit" in small.stats.launches) is not owned
     assert small.stats.chunks > 3 * len(small.stats.items_per_level)
     assert small.stats.leaf_sorts > 1 == big.stats.leaf_sorts   # the leaf list filled up and was written in parts
     assert small.stats.peak_worklist_bytes <= small.stats.budget_bytes

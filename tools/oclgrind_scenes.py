@@ -9,7 +9,8 @@ Cases (8x8 to 24x24 pixels; the worklist budget is 1 MiB unless said, see BUDGET
   two-pass           the teapot, zbuffer two-pass, aov uv
   atomic64           the teapot, zbuffer atomic64 (fails where the device lacks 64-bit atomics)
   chunked            the teapot, 24x24, budget_mib 0.7 (tens of chunks); chunked-2p: two-pass
-  teapot-group, chunked-group, refine-group: those cases with GROUP_COMPACT on (as on GPUs)
+  teapot-group, chunked-group, refine-group: those cases as on GPUs (GROUP_COMPACT, OWNED_TILES 0)
+  tiles              refine-leaf with tiles of 4 samples (SORT_TILE): 16 write_tiles work-items
   lights             the teapot with a point light added (specular as in the file), one-sided
   generic            the teapot, specialise off (every feature compiled in), work-group size 32
   leaf               the teapot, leaf_size 2.5 (leaves writing up to 9 samples)
@@ -116,7 +117,7 @@ def cases():
 
 DEFAULT_CASES = ["layout", "teapot", "two-pass", "chunked", "chunked-2p", "lights", "generic", "leaf",
                  "refine", "refine-leaf", "casteljau", "catmull", "near", "near-refine", "degenerate",
-                 "degenerate-refine", "collapsed", "empty", "teapot-group", "chunked-group", "refine-group"]
+                 "degenerate-refine", "collapsed", "empty", "teapot-group", "chunked-group", "refine-group", "tiles"]
 
 
 def lights_scene():
@@ -126,21 +127,25 @@ def lights_scene():
     return patchcl.scene_from_dict(d, path=str(TEAPOT))
 
 
-# Cases run with bound_split's work-group compaction (GROUP_COMPACT, what GPUs get), although
-# Oclgrind's device counts as a CPU too.
-GROUP_COMPACT_CASES = {"teapot-group": "teapot", "chunked-group": "chunked", "refine-group": "refine-leaf"}
+# Cases run with other defines than Oclgrind's device gets (it counts as a CPU): name -> (case,
+# defines). The -group ones with what GPUs get: work-group compaction (GROUP_COMPACT) and atomic
+# leaf writes with commit (OWNED_TILES 0); tiles: write_tiles with tiles of 4 samples (leaf boxes of
+# at most 3), 16 of them at 16x16, so that the race check sees work-items of one launch side by side.
+DEFINE_CASES = {"teapot-group": ("teapot", {"GROUP_COMPACT": True, "OWNED_TILES": False}),
+                "chunked-group": ("chunked", {"GROUP_COMPACT": True, "OWNED_TILES": False}),
+                "refine-group": ("refine-leaf", {"GROUP_COMPACT": True, "OWNED_TILES": False}),
+                "tiles": ("refine-leaf", {"SORT_TILE": 4})}
 
 
 def render_case(name, device=None):
     from patchcl import device as devmod
-    base = GROUP_COMPACT_CASES.get(name, name)
+    base, overrides = DEFINE_CASES.get(name, (name, None))
     make, kw = cases()[base]
     kw = {"budget_mib": BUDGET_MIB, **kw}
-    if name not in GROUP_COMPACT_CASES:
+    if overrides is None:
         return patchcl.render(make(), patchcl.RenderOptions(device=device, **kw))
     plain = devmod.kernel_defines
-    devmod.kernel_defines = lambda scene, options, atomic64, cpu=False, relaxed=False, clwb=False: plain(
-        scene, options, atomic64, cpu=False, relaxed=relaxed, clwb=clwb)
+    devmod.kernel_defines = lambda *a, **k: {**plain(*a, **k), **overrides}
     try:
         return patchcl.render(make(), patchcl.RenderOptions(device=device, **kw))
     finally:
@@ -180,7 +185,7 @@ def selftest():
 def main(names):
     if os.environ.get("OCLGRIND_CHECK_API"):
         quiet_pyopencl_probe()
-    table = {**cases(), **dict.fromkeys(GROUP_COMPACT_CASES)}
+    table = {**cases(), **dict.fromkeys(DEFINE_CASES)}
     unknown = [n for n in names if n not in table and n not in ("layout", "selftest")]
     if unknown:
         sys.exit(f"oclgrind_scenes.py: unknown case(s) {', '.join(unknown)} (known: layout {' '.join(table)})")
