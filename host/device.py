@@ -24,7 +24,7 @@ POCL_PLATFORM = "Portable Computing Language"
 PROGRAM_DEFINES = {
     "layout": (),
     "bound_split": ("MAX_LEVEL", "MAX_EYE_SPLITS", "STALL_LEVEL", "LEAF_SIZE", "LEAF_CATMULL", "LEAF_SAMPLES", "REFINE",
-                    "REFINE_TOL", "SUBDIVISION", "GROUP_COMPACT", "ZBUF_ATOMIC64", "ZBUF_RELAXED_LOAD", "TARGET_CLWB", "OWNED_TILES", "SORT_TILE"),
+                    "REFINE_TOL", "SUBDIVISION", "ZBUF_ATOMIC64", "ZBUF_RELAXED_LOAD", "TARGET_CLWB", "OWNED_TILES", "SORT_TILE"),
     "sample": ("LEAF_SAMPLES", "ZBUF_ATOMIC64", "TARGET_CLWB"),
     "shade": ("TARGET_CLWB", "ZBUF_ATOMIC64", "N_DISTANT", "N_POINT", "HAS_SPECULAR", "TWO_SIDED", "AOV_NORMAL", "AOV_UV"),
 }
@@ -255,7 +255,7 @@ def kernel_defines(scene, options, atomic64, cpu=False, relaxed=False, clwb=Fals
     """The one dict of -D defines that specialises the kernels to a scene and its options.
     With options.specialise off every feature is compiled in: light counts become kernel arguments
     (N_DISTANT = N_POINT = -1), specular and both AOVs on (their buffers are then written too).
-    cpu: the device is a CPU (bound_split.cl: GROUP_COMPACT, OWNED_TILES); relaxed: it has relaxed atomic loads
+    cpu: the device is a CPU (bound_split.cl: OWNED_TILES); relaxed: it has relaxed atomic loads
     (has_relaxed_loads); clwb: build with the CLWB feature (adds_clwb)."""
     kinds = [light.kind for light in scene.lights]
     n_lit = kinds.count("distant") + kinds.count("point")
@@ -271,11 +271,10 @@ def kernel_defines(scene, options, atomic64, cpu=False, relaxed=False, clwb=Fals
         "REFINE": bool(options.refine),
         "REFINE_TOL": REFINE_TOL,
         "SUBDIVISION": SUBDIVISION_FORMS.index(options.subdivision),
-        "GROUP_COMPACT": not cpu,
         "OWNED_TILES": bool(cpu),
         "SORT_TILE": SORT_TILE,
         "ZBUF_ATOMIC64": bool(atomic64),
-        "ZBUF_RELAXED_LOAD": bool(relaxed),
+        "ZBUF_RELAXED_LOAD": bool(relaxed) and not cpu,  # write_tiles reads its tiles plainly
         "TARGET_CLWB": bool(clwb),
         "N_DISTANT": -1 if every else kinds.count("distant"),
         "N_POINT": -1 if every else kinds.count("point"),

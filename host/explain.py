@@ -102,9 +102,15 @@ def features(scene, options, defines, zreason):
         ("AOVs", ", ".join(aovs) or "none",
          ("specialise off: both written" if not options.specialise else "--aov") + " (AOV_NORMAL, AOV_UV)"),
         ("z-buffer", "atomic64" if d.get("ZBUF_ATOMIC64") else "two-pass", zreason + " (ZBUF_ATOMIC64)"),
-        ("early z", "relaxed loads" if d.get("ZBUF_RELAXED_LOAD") else "atomic OR",
-         "the device " + ("has" if d.get("ZBUF_RELAXED_LOAD") else "lacks") + " OpenCL C 3.0 device-scope atomics; "
-         "leaves read the z-buffer that way (ZBUF_RELAXED_LOAD)"),
+        ("leaf writes", "by tile" if d.get("OWNED_TILES") else "atomic",
+         ("a CPU: one work-item per screen tile, four launches of tiles two apart, plain z-buffer writes"
+          if d.get("OWNED_TILES") else "not a CPU: one work-item per leaf, atomic_min, then commit")
+         + " (OWNED_TILES, SORT_TILE)"),
+        ("early z", "plain loads" if d.get("OWNED_TILES") else
+         "relaxed loads" if d.get("ZBUF_RELAXED_LOAD") else "atomic OR",
+         "leaves read the z-buffer that way: " + ("their tile's own" if d.get("OWNED_TILES") else "the device "
+         + ("has" if d.get("ZBUF_RELAXED_LOAD") else "lacks") + " OpenCL C 3.0 device-scope atomics")
+         + " (ZBUF_RELAXED_LOAD)"),
         ("CLWB", onoff(d.get("TARGET_CLWB")), "PoCL on a CPU with CLWB: its kernel library's builtins are then "
          "inlined (kernels/target.h, TARGET_CLWB)"),
         ("refine", onoff(d.get("REFINE", options.refine)), "--refine (REFINE)"),

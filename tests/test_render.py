@@ -231,24 +231,26 @@ def test_bit_identical_across_runs_work_group_sizes_and_zbuffer_modes(teapot):
             assert a.tobytes() == b.tobytes(), kw
 
 
-def test_group_compaction_gives_the_identical_image(teapot, monkeypatch):
-    """bound_split's two ways of appending children and leaves (GROUP_COMPACT: per work-group, as
-    GPUs get, or per work-item, as CPUs get), and early z's two ways of reading the z-buffer (an
-    atomic OR of 0, or on OpenCL C 3.0 a relaxed atomic load) give the same frame: the z-buffer
-    keeps the least key. So do kernels built with and without the CLWB feature (kernels/target.h:
-    PoCL then inlines its builtins)."""
+def test_gpu_kernels_give_the_identical_image(teapot, monkeypatch):
+    """The kernels as a GPU gets them (write_leaves with atomic z-buffer writes and commit, early z
+    reading the z-buffer with an atomic OR of 0, no CLWB feature) give the frame of the CPU's
+    (write_tiles, relaxed loads where OpenCL C 3.0 has them, CLWB where PoCL's builtins need it to
+    inline): the z-buffer keeps the least key."""
     kw = dict(width=128, height=128, aovs=("uv", "normal"))
+    dev = patchcl.device.select_device(None)
     cpu = _render(teapot, **kw)
+    assert cpu.stats.defines["OWNED_TILES"] is True and cpu.stats.defines["ZBUF_RELAXED_LOAD"] is False
+    assert cpu.stats.defines["TARGET_CLWB"] is patchcl.device.adds_clwb(dev)
     plain = patchcl.device.kernel_defines
-    monkeypatch.setattr(patchcl.device, "kernel_defines", lambda scene, options, atomic64, cpu=False, relaxed=False,
-                        clwb=False: plain(scene, options, atomic64, cpu=False, relaxed=False, clwb=False))
-    gpu = _render(teapot, **kw)
-    assert cpu.stats.defines["GROUP_COMPACT"] is False and gpu.stats.defines["GROUP_COMPACT"] is True
-    assert gpu.stats.defines["ZBUF_RELAXED_LOAD"] is False and gpu.stats.defines["TARGET_CLWB"] is False
-    assert cpu.stats.defines["TARGET_CLWB"] is patchcl.device.adds_clwb(patchcl.device.select_device(None))
-    assert cpu.stats.defines["ZBUF_RELAXED_LOAD"] is patchcl.device.has_relaxed_loads(patchcl.device.select_device(None))
-    for a, b in ((cpu.color, gpu.color), (cpu.z, gpu.z), (cpu.patch, gpu.patch), (cpu.uv, gpu.uv)):
-        assert a.tobytes() == b.tobytes()
+    for relaxed in {False, patchcl.device.has_relaxed_loads(dev)}:
+        monkeypatch.setattr(patchcl.device, "kernel_defines", lambda scene, options, atomic64, cpu=False,
+                            relaxed=False, clwb=False, r=relaxed: plain(scene, options, atomic64, relaxed=r))
+        gpu = _render(teapot, **kw)
+        assert gpu.stats.defines["OWNED_TILES"] is False and gpu.stats.defines["TARGET_CLWB"] is False
+        assert gpu.stats.defines["ZBUF_RELAXED_LOAD"] is relaxed
+        for a, b in ((cpu.color, gpu.color), (cpu.z, gpu.z), (cpu.patch, gpu.patch), (cpu.uv, gpu.uv),
+                     (cpu.normal, gpu.normal)):
+            assert a.tobytes() == b.tobytes(), relaxed
 
 
 def test_owned_tiles_give_the_identical_image(teapot, monkeypatch):

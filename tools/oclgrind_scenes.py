@@ -9,7 +9,7 @@ Cases (8x8 to 24x24 pixels; the worklist budget is 1 MiB unless said, see BUDGET
   two-pass           the teapot, zbuffer two-pass, aov uv
   atomic64           the teapot, zbuffer atomic64 (fails where the device lacks 64-bit atomics)
   chunked            the teapot, 24x24, budget_mib 0.7 (tens of chunks); chunked-2p: two-pass
-  teapot-group, chunked-group, refine-group: those cases as on GPUs (GROUP_COMPACT, OWNED_TILES 0)
+  teapot-gpu, chunked-gpu, refine-gpu: those cases as on GPUs (OWNED_TILES 0: write_leaves, commit)
   tiles              refine-leaf with tiles of 4 samples (SORT_TILE): 16 write_tiles work-items
   lights             the teapot with a point light added (specular as in the file), one-sided
   generic            the teapot, specialise off (every feature compiled in), work-group size 32
@@ -117,7 +117,7 @@ def cases():
 
 DEFAULT_CASES = ["layout", "teapot", "two-pass", "chunked", "chunked-2p", "lights", "generic", "leaf",
                  "refine", "refine-leaf", "casteljau", "catmull", "near", "near-refine", "degenerate",
-                 "degenerate-refine", "collapsed", "empty", "teapot-group", "chunked-group", "refine-group", "tiles"]
+                 "degenerate-refine", "collapsed", "empty", "teapot-gpu", "chunked-gpu", "refine-gpu", "tiles"]
 
 
 def lights_scene():
@@ -128,12 +128,11 @@ def lights_scene():
 
 
 # Cases run with other defines than Oclgrind's device gets (it counts as a CPU): name -> (case,
-# defines). The -group ones with what GPUs get: work-group compaction (GROUP_COMPACT) and atomic
-# leaf writes with commit (OWNED_TILES 0); tiles: write_tiles with tiles of 4 samples (leaf boxes of
+# defines). The -gpu ones with what GPUs get: atomic leaf writes with commit (OWNED_TILES 0); tiles: write_tiles with tiles of 4 samples (leaf boxes of
 # at most 3), 16 of them at 16x16, so that the race check sees work-items of one launch side by side.
-DEFINE_CASES = {"teapot-group": ("teapot", {"GROUP_COMPACT": True, "OWNED_TILES": False}),
-                "chunked-group": ("chunked", {"GROUP_COMPACT": True, "OWNED_TILES": False}),
-                "refine-group": ("refine-leaf", {"GROUP_COMPACT": True, "OWNED_TILES": False}),
+DEFINE_CASES = {"teapot-gpu": ("teapot", {"OWNED_TILES": False}),
+                "chunked-gpu": ("chunked", {"OWNED_TILES": False}),
+                "refine-gpu": ("refine-leaf", {"OWNED_TILES": False}),
                 "tiles": ("refine-leaf", {"SORT_TILE": 4})}
 
 
