@@ -2,12 +2,15 @@
 
 The worklist lives in one pool buffer inside the memory budget. Live items form a stack of
 segments, one per level in flight. The host pops the top segment and processes a chunk of at most
-K items from its end, then moves the children (at most 2K) down over the consumed chunk, so live
-items stay contiguous; the children are processed before the rest of their level (depth first
-over chunks). Each level in flight keeps at most K unprocessed items, and there are at most
-2 * max_level levels, so with K = (capacity - roots) / (2 * max_level + 4) the pool never runs out,
-whatever the image size, and no work is ever dropped. Two counters (children appended, leaves
-listed) are read per chunk; arguments that stay for the frame are set once.
+K items from its end; bound_split takes each item two levels down (the item, then its halves), so
+its children (at most 4K, two levels down) go on top, and the children are processed before the
+rest of their level (depth first over chunks). The chunk's place stays a hole below them until the
+pool would overflow; then every segment moves down over the holes (compaction). Compacted, each
+segment below the top holds at most 3K items (the roots excepted), the top at most 4K plus its
+chunk's 4K children, and there are at most max_level + 1 segments (every other level of
+0..2 max_level), so with K = (capacity - roots) / (3 max_level + 11) the pool never runs out,
+whatever the image size, and no work is ever dropped. Three counters (children appended, leaves
+listed, halves classified) are read per chunk; arguments that stay for the frame are set once.
 
 Leaves go to a list of LEAF_LIST_CHUNKS * K items. When the next chunk could overflow it, and at the
 end, the host sorts the list by each leaf's least control-point depth (nearest first) and
@@ -102,11 +105,16 @@ def chunk_item_bytes(slots_per_item):
     return slots_per_item * LEAF_SLOT.itemsize + LEAF_LIST_CHUNKS * LEAF_BYTES
 
 
+def schedule_depth(max_level):
+    """Pool items per chunk item the schedule keeps room for (the module's docstring)."""
+    return 3 * max_level + 11
+
+
 def schedule(budget_bytes, max_alloc, n_patches, max_level, slots_per_item=1):
     """(pool capacity, chunk size K) for a budget: 16 bytes per pool item plus chunk_item_bytes per
     chunk item; the pool, the slots and the leaf list each at most what one device allocation and a
     uint index hold."""
-    depth = 2 * max_level + 4
+    depth = schedule_depth(max_level)
     slot_bytes = slots_per_item * LEAF_SLOT.itemsize
     capacity = int(budget_bytes) * depth // (WORK_ITEM.itemsize * depth + chunk_item_bytes(slots_per_item))
     capacity = min(capacity, max_alloc // WORK_ITEM.itemsize, 2**31)
@@ -146,7 +154,7 @@ def subdivide(queue, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf_g,
     capacity, max_chunk = schedule(stats.bytes_budget, ctx.devices[0].max_mem_alloc_size, n_roots,
                                    options.max_level, slots_per_item)
     if capacity < MIN_BUDGET_ITEMS + n_roots or max_chunk < 1:
-        depth = 2 * options.max_level + 4
+        depth = schedule_depth(options.max_level)
         need = (MIN_BUDGET_ITEMS + n_roots) * (WORK_ITEM.itemsize + chunk_item_bytes(slots_per_item) / depth)
         need_mib = math.ceil(need / 2**20 * 1000 + 1) / 1000
         if capped:
@@ -171,8 +179,9 @@ def subdivide(queue, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf_g,
     tile = programs["sort_tile"]   # the side of the tiles the leaf list is sorted by
     tiles_x = -(-ws // tile)
     tiles_g = scratch_buffer(ctx, "tile_ranges", 8 * tiles_x * -(-hs // tile)) if owned else None
-    appended_g = cl.Buffer(ctx, mf.READ_WRITE, 8)  # children appended so far, leaves listed (bound_split.cl)
-    cl.enqueue_fill_buffer(queue, appended_g, np.uint32(0), 0, 8)
+    # children appended so far, leaves listed, halves classified (bound_split.cl)
+    appended_g = cl.Buffer(ctx, mf.READ_WRITE, 12)
+    cl.enqueue_fill_buffer(queue, appended_g, np.uint32(0), 0, 12)
     leaf_cap = LEAF_LIST_CHUNKS * max_chunk
     leaves_g = scratch_buffer(ctx, "leaves", leaf_cap * LEAF_RECORD.itemsize)
     keys_g = scratch_buffer(ctx, "leaf_keys", leaf_cap * 8)
@@ -193,8 +202,8 @@ def subdivide(queue, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf_g,
         payload_min = None if programs["atomic64"] else programs["sample"].payload_min
     wg = options.work_group_size
     item = WORK_ITEM.itemsize
-    counters = np.zeros(2, dtype=np.uint32)
-    appended = listed = 0
+    counters = np.zeros(3, dtype=np.uint32)
+    appended = listed = halves = 0
     u32 = np.uint32
     # Arguments that stay for the frame are set once (clSetKernelArg costs about 12 us on PoCL).
     bound_split.set_args(clip_g, pool_g, u32(0), u32(0), u32(0), appended_g, u32(0), u32(capacity),
@@ -279,13 +288,13 @@ def subdivide(queue, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf_g,
     while segments:
         off, n, level = segments.pop()
         k = min(n, max_chunk)
-        if off + n + 2 * k > capacity:
+        if off + n + 4 * k > capacity:
             off = compact((off, n, level))
         top = off + n
-        if top + 2 * k > capacity:
+        if top + 4 * k > capacity:
             raise RuntimeError(f"internal error: the chunk schedule overran the pool at level {level}")
         first = top - k
-        if listed + k > leaf_cap:
+        if listed + 2 * k > leaf_cap:
             write_listed(listed)
             listed = 0
         gsize = _round_up(k, wg)
@@ -296,13 +305,15 @@ def subdivide(queue, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf_g,
             set_leaf_args()
         cl.enqueue_copy(queue, counters, appended_g)  # blocking: the one read per chunk
         children = (int(counters[0]) - appended) % 2**32
-        appended, listed = int(counters[0]), int(counters[1])
+        inner = (int(counters[2]) - halves) % 2**32
+        appended, listed, halves = int(counters[0]), int(counters[1]), int(counters[2])
         if top + children > capacity:
             raise RuntimeError(f"internal error: the pool overflowed at level {level}")
 
-        while len(stats.items_per_level) <= level:
+        while len(stats.items_per_level) <= level + 1:
             stats.items_per_level.append(0)
         stats.items_per_level[level] += k
+        stats.items_per_level[level + 1] += inner
         stats.chunks += 1
         if sum(stats.items_per_level) > max_items:
             raise RenderError(f"subdivision stopped after {max_items} subpatches (max_subpatches_per_sample "
@@ -321,8 +332,10 @@ def subdivide(queue, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf_g,
         if n > k:
             segments.append((off, n - k, level))
         if children:
-            segments.append((top, children, level + 1))
+            segments.append((top, children, level + 2))
 
+    while stats.items_per_level and not stats.items_per_level[-1]:
+        stats.items_per_level.pop()   # a last level of halves that held none
     if listed:
         write_listed(listed)
     # The counters are read without waiting: the caller enqueues shading first (collect_counts).

@@ -599,16 +599,40 @@ inline ulong leaf_key(const float W[16], sample_box box, uint ws)
     return ((ulong)tile << 32) | as_uint(fmax(w, 0.0f));
 }
 
+/* Splits an item into a work-item's private list of pool children (children appended at *nc), or
+   lists it as a leaf (leaf[*nl], key[*nl]); counts its class in lstats. */
+inline int step(__global const clip_patch* patches, work_item it, uint ws, uint hs, float near,
+                __local uint* lstats, work_item* kids, int* nc, leaf_record* leaf, ulong* key, int* nl)
+{
+    float X[16], Y[16], W[16];
+    sample_box box;
+    int along_u = 1;
+    int cls = classify(patches + it.patch, it, ws, hs, near, X, Y, W, &box, &along_u);
+    atomic_inc(&lstats[cls]);
+    if (cls == CLS_LEAF) {
+        leaf[*nl] = (leaf_record){it, box.i0, box.j0, box.ni, box.nj, box.folds, box.k2};
+        key[(*nl)++] = leaf_key(W, box, ws);
+    } else if (cls == CLS_SPLIT || cls == CLS_EYE_SPLIT) {
+        children(it, cls, along_u, kids + *nc, kids + *nc + 1);
+        *nc += 2;
+    }
+    return cls;
+}
+
+/* Two levels of subdivision per launch: each work-item classifies its item and, if it splits, both
+   halves at once, so that a frame takes half as many launches and host round trips (about 0.3 ms
+   each on PoCL); the host counts the halves' level from appended[2]. */
 __kernel void bound_split(
     __global const clip_patch* patches,  /* in: every patch, raster-homogeneous */
     __global work_item* pool,            /* in: items [first, first + count); out: children from top */
     uint first, uint count,
     uint top,                            /* first free pool index: children are appended from here */
     __global uint* appended,             /* in/out: [0] pool items appended so far in the frame (a
-                                            running count); [1] items in the leaf list */
+                                            running count); [1] items in the leaf list; [2] halves
+                                            classified in the launch's second level (a running count) */
     uint appended0,                      /* appended[0] before this launch */
     uint capacity,                       /* pool size in items (the host keeps the leaf list from
-                                            overflowing: it holds at least count more) */
+                                            overflowing: it holds at least 2 count more) */
     __global leaf_record* leaves,        /* out: the leaf list, appended at appended[1] */
     __global ulong* leaf_keys,           /* out: each leaf's leaf_key */
     __global uint* stats,                /* in/out: NSTATS counters */
@@ -620,30 +644,26 @@ __kernel void bound_split(
        1024x1024 (the 2 cores contending for the counters' cache lines). The frame is the same
        whatever order the children and leaves are appended in. */
     __local uint lstats[NCLASSES];
-    __local uint lchildren, lleaves, lbase, lleaf_base;
+    __local uint lchildren, lleaves, lhalves, lbase, lleaf_base;
     uint lid = get_local_id(0), i = get_global_id(0);
     if (lid == 0) {
         for (int k = 0; k < NCLASSES; ++k) lstats[k] = 0u;
-        lchildren = lleaves = 0u;
+        lchildren = lleaves = lhalves = 0u;
     }
     barrier(CLK_LOCAL_MEM_FENCE);
 
-    work_item it;
-    sample_box box;
-    int cls = -1, along_u = 1;
-    uint my = 0u;
-    ulong key = 0u;
+    work_item halves[2], kids[4];
+    leaf_record leaf[2];
+    ulong key[2];
+    int nh = 0, nc = 0, nl = 0;
+    uint my_child = 0u, my_leaf = 0u;
     if (i < count) {
-        it = pool[first + i];
-        float X[16], Y[16], W[16];
-        cls = classify(patches + it.patch, it, ws, hs, near, X, Y, W, &box, &along_u);
-        atomic_inc(&lstats[cls]);
-        if (cls == CLS_LEAF) {
-            my = atomic_inc(&lleaves);
-            key = leaf_key(W, box, ws);
-        } else if (cls == CLS_SPLIT || cls == CLS_EYE_SPLIT) {
-            my = atomic_add(&lchildren, 2u);
-        }
+        step(patches, pool[first + i], ws, hs, near, lstats, halves, &nh, leaf, key, &nl);
+        for (int h = 0; h < nh; ++h)
+            step(patches, halves[h], ws, hs, near, lstats, kids, &nc, leaf, key, &nl);
+        if (nh) atomic_add(&lhalves, (uint)nh);
+        if (nc) my_child = atomic_add(&lchildren, (uint)nc);
+        if (nl) my_leaf = atomic_add(&lleaves, (uint)nl);
     }
     barrier(CLK_LOCAL_MEM_FENCE);
     if (lid == 0) {
@@ -653,19 +673,18 @@ __kernel void bound_split(
             lbase = capacity;  /* marks: write nothing */
         }
         lleaf_base = lleaves ? atomic_add(appended + 1, lleaves) : 0u;
+        if (lhalves) atomic_add(appended + 2, lhalves);
         for (int k = 0; k < NCLASSES; ++k)
             if (lstats[k]) atomic_add(stats + k, lstats[k]);
     }
     barrier(CLK_LOCAL_MEM_FENCE);
-    if (cls == CLS_LEAF) {
-        leaves[lleaf_base + my] = (leaf_record){it, box.i0, box.j0, box.ni, box.nj, box.folds, box.k2};
-        leaf_keys[lleaf_base + my] = key;
-    } else if ((cls == CLS_SPLIT || cls == CLS_EYE_SPLIT) && lbase < capacity) {
-        work_item a, b;
-        children(it, cls, along_u, &a, &b);
-        pool[lbase + my] = a;
-        pool[lbase + my + 1u] = b;
+    for (int k = 0; k < nl; ++k) {
+        leaves[lleaf_base + my_leaf + k] = leaf[k];
+        leaf_keys[lleaf_base + my_leaf + k] = key[k];
     }
+    if (lbase < capacity)
+        for (int k = 0; k < nc; ++k)
+            pool[lbase + my_child + k] = kids[k];
 }
 
 /* Leaf k of the sorted list: its control points again, then write_leaf. */
