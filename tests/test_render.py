@@ -369,7 +369,10 @@ def test_4096_teapot_renders_inside_the_default_budget(teapot):
     big = _render(teapot, width=4096, height=4096)
     small = _render(teapot, width=512, height=512)
     assert big.stats.peak_worklist_bytes <= big.stats.budget_bytes == 256 * 2**20
-    assert big.stats.chunks > len(big.stats.items_per_level)   # it had to work in chunks
+    # Within 8 MiB it works in chunks, to the same frame.
+    tight = _render(teapot, width=4096, height=4096, budget_mib=8.0)
+    assert tight.stats.chunks > len(tight.stats.items_per_level) and tight.stats.peak_worklist_bytes <= 8 * 2**20
+    assert tight.color.tobytes() == big.color.tobytes() and tight.z.tobytes() == big.z.tobytes()
     # Coverage scales with the pixel count (up to the silhouette band).
     ratio = big.alpha.mean() / small.alpha.mean()
     assert abs(ratio - 1.0) < 0.01
