@@ -124,6 +124,11 @@ def _zbuffer_mode(dev, options):
     return atomic64
 
 
+def _tiled_samples(width, height, tile):
+    """Samples in the z-buffer: the frame padded to whole tiles (kernels/zbuffer.h: ZBUF_INDEX)."""
+    return -(-width // tile) * tile * (-(-height // tile) * tile)
+
+
 def render(scene, options=None):
     """Render a scene.Scene with RenderOptions; returns a RenderResult."""
     options = (options or RenderOptions()).validated()
@@ -133,9 +138,10 @@ def render(scene, options=None):
         raise RenderError(f"camera.near {scene.camera.near:g} is beyond float32 range")
     dev = devmod.select_device(options.device)
     n = width * height
-    frame_bytes = n * (8 + HIT_RECORD.itemsize + 16 + 4 + 12 * (len(options.aovs) if options.specialise else 2))
+    tiled = _tiled_samples(width, height, devmod.SORT_TILE)   # the z-buffer's samples, whole tiles
+    frame_bytes = tiled * (8 + HIT_RECORD.itemsize) + n * (16 + 4 + 12 * (len(options.aovs) if options.specialise else 2))
     limit = min(dev.global_mem_size * MAX_FRAME_BYTES_FRACTION, dev.max_mem_alloc_size * 4)
-    if frame_bytes > limit or n * HIT_RECORD.itemsize > dev.max_mem_alloc_size or n >= 2**32:
+    if frame_bytes > limit or tiled * HIT_RECORD.itemsize > dev.max_mem_alloc_size or tiled >= 2**32:
         raise RenderError(f"a {width}x{height} image needs {frame_bytes / 2**30:.2f} GiB of frame buffers; "
                           f"{devmod.describe(dev)} allows {limit / 2**30:.2f} GiB")
     atomic64 = _zbuffer_mode(dev, options)
@@ -168,9 +174,10 @@ def render(scene, options=None):
     clip_g = cl.Buffer(ctx, mf.READ_ONLY, max(1, clip_np.nbytes))
     if len(clip_np):
         events.append(("upload", cl.enqueue_copy(queue, clip_g, clip_np, is_blocking=False)))
-    zbuf_g = devmod.scratch_buffer(ctx, "zbuf", 8 * n)
-    zrec_g = devmod.scratch_buffer(ctx, "zrec", HIT_RECORD.itemsize * n)
-    events.append(("clear", cl.enqueue_fill_buffer(queue, zbuf_g, np.uint8(0xFF), 0, 8 * n)))
+    tiled = _tiled_samples(width, height, defines["SORT_TILE"])
+    zbuf_g = devmod.scratch_buffer(ctx, "zbuf", 8 * tiled)
+    zrec_g = devmod.scratch_buffer(ctx, "zrec", HIT_RECORD.itemsize * tiled)
+    events.append(("clear", cl.enqueue_fill_buffer(queue, zbuf_g, np.uint8(0xFF), 0, 8 * tiled)))
 
     world_g = cl.Buffer(ctx, mf.READ_ONLY, max(1, world_np.nbytes))
     if len(world_np):

@@ -455,6 +455,7 @@ inline void write_leaf(const float X[16], const float Y[16], const float W[16], 
 {
     uint payload = item_hash(it.patch, it.u0, it.v0, it.levels);
     item_rect rect = rect_of(it);
+    uint tiles_x = (ws + SORT_TILE - 1u) / SORT_TILE;
     uint lu = LEVEL_U(it.levels), lv = LEVEL_V(it.levels);
     int count = min(box.ni * box.nj, (int)LEAF_SAMPLES);  /* the host sizes LEAF_SAMPLES to hold every leaf */
     uint n = 0u;
@@ -498,7 +499,7 @@ inline void write_leaf(const float X[16], const float Y[16], const float W[16], 
         int8 k = box.folds ? (int8)(q) : k0 + (int8)(0, 1, 2, 3, 4, 5, 6, 7);
         int8 col = k % box.ni, row = k / box.ni;
         uint I[8];
-        vstore8(convert_uint8(box.j0 + row) * ws + convert_uint8(box.i0 + col), 0, I);
+        vstore8(ZBUF_INDEX(convert_uint8(box.i0 + col), convert_uint8(box.j0 + row), tiles_x), 0, I);
         int lanes_used = box.folds ? 1 : min(8, count - k0);
         /* Early z: a group whose samples all hold nearer keys needs no Newton. The leaves arrive
            front to back, so most hidden ones find their samples covered. */
@@ -562,7 +563,8 @@ inline void write_leaf(const float X[16], const float Y[16], const float W[16], 
         float sx = (float)i + 0.5f, sy = (float)j + 0.5f;
         *max_err = fmax(*max_err, wc > near ? hypot(xc - sx, yc - sy) : INFINITY);
         ++*written;
-        write_sample(zbuf, out, &n, it, rect, payload, j * ws + i, depth_bits, 0.5f, 0.5f, 0.0f, 0.0f, 0.0f);
+        write_sample(zbuf, out, &n, it, rect, payload, ZBUF_INDEX(i, j, tiles_x), depth_bits, 0.5f, 0.5f,
+                     0.0f, 0.0f, 0.0f);
     }
 #endif
 #if !OWNED_TILES

@@ -58,8 +58,8 @@ inline float3 phong(float3 n, float3 V, float3 L, float3 radiance, __global cons
 }
 
 __kernel void shade(
-    __global const ulong* zbuf,              /* in: winning key per sample */
-    __global const hit_record* zrec,         /* in: winning record per sample */
+    __global const ulong* zbuf,              /* in: winning key per sample (zbuffer.h: ZBUF_INDEX) */
+    __global const hit_record* zrec,         /* in: winning record per sample, the same way */
     __global const world_patch* patches,     /* in: patches, eye at the origin, world axes */
     __global const uint* patch_material,     /* in: material index per patch (piece) */
     __global const material* materials,      /* in */
@@ -83,8 +83,8 @@ __kernel void shade(
 {
     uint x = get_global_id(0), y = get_global_id(1);
     if (x >= width || y >= height) return;
-    uint s = y * width + x;
-    ulong key = zbuf[s];
+    uint s = y * width + x, z = ZBUF_INDEX(x, y, (width + SORT_TILE - 1u) / SORT_TILE);
+    ulong key = zbuf[z];
     if (key == ZBUF_EMPTY) {
         vstore3(background.xyz, s, color);
         alpha[s] = 0.0f;
@@ -97,7 +97,7 @@ __kernel void shade(
 #endif
         return;
     }
-    hit_record r = zrec[s];
+    hit_record r = zrec[z];
     float u = clamp(r.u, 0.0f, 1.0f), v = clamp(r.v, 0.0f, 1.0f);
     float3 n = vload3(0, r.normal), P;
     float Z = as_float((uint)(key >> 32));
