@@ -26,7 +26,7 @@ PROGRAM_DEFINES = {
     "bound_split": ("MAX_LEVEL", "MAX_EYE_SPLITS", "STALL_LEVEL", "LEAF_SIZE", "LEAF_CATMULL", "LEAF_SAMPLES", "REFINE",
                     "REFINE_TOL", "SUBDIVISION", "ZBUF_ATOMIC64", "ZBUF_RELAXED_LOAD", "TARGET_CLWB", "OWNED_TILES", "SORT_TILE"),
     "sample": ("LEAF_SAMPLES", "ZBUF_ATOMIC64", "TARGET_CLWB"),
-    "shade": ("TARGET_CLWB", "SORT_TILE", "ZBUF_ATOMIC64", "N_DISTANT", "N_POINT", "HAS_SPECULAR", "TWO_SIDED", "AOV_NORMAL", "AOV_UV"),
+    "shade": ("TARGET_CLWB", "SORT_TILE", "ZBUF_ATOMIC64", "N_DISTANT", "N_POINT", "HAS_SPECULAR", "SPECULAR_POWER", "SPECULAR_CUTOFF", "TWO_SIDED", "AOV_NORMAL", "AOV_UV"),
 }
 
 
@@ -261,6 +261,7 @@ def kernel_defines(scene, options, atomic64, cpu=False, relaxed=False, clwb=Fals
     n_lit = kinds.count("distant") + kinds.count("point")
     used = set(int(m) for m in np.unique(scene.patch_material)) if len(scene.patch_material) else set()
     every = not options.specialise
+    power = 0 if every else specular_power(scene.materials[m] for m in used)
     return {
         "MAX_LEVEL": options.max_level,
         "MAX_EYE_SPLITS": options.max_eye_splits,
@@ -279,10 +280,25 @@ def kernel_defines(scene, options, atomic64, cpu=False, relaxed=False, clwb=Fals
         "N_DISTANT": -1 if every else kinds.count("distant"),
         "N_POINT": -1 if every else kinds.count("point"),
         "HAS_SPECULAR": every or (n_lit > 0 and any(scene.materials[m].ks > 0 for m in used)),
+        "SPECULAR_POWER": power,
+        "SPECULAR_CUTOFF": float(np.float32(2.0 ** (-100.0 / power))) if power else 0.0,
         "TWO_SIDED": bool(options.two_sided),
         "AOV_NORMAL": every or "normal" in options.aovs,
         "AOV_UV": every or "uv" in options.aovs,
     }
+
+
+MAX_SPECULAR_POWER = 256  # an integer exponent up to this is compiled in as products (SPECULAR_POWER)
+
+
+def specular_power(materials):
+    """The Phong exponent, when every material with a specular term has the same one and it is an
+    integer in [1, MAX_SPECULAR_POWER]; else 0 (kernels/shade.cl: SPECULAR_POWER)."""
+    exponents = {m.exponent for m in materials if m.ks > 0}
+    if len(exponents) != 1:
+        return 0
+    e = exponents.pop()
+    return int(e) if e == int(e) and 1 <= e <= MAX_SPECULAR_POWER else 0
 
 
 def error_bound(options):

@@ -98,6 +98,10 @@ def features(scene, options, defines, zreason):
         ("lights", f"{kinds.count('ambient')} ambient, {kinds.count('distant')} distant, {kinds.count('point')} point",
          light_how),
         ("specular", onoff(d.get("HAS_SPECULAR")), spec_why + " (HAS_SPECULAR)"),
+        ("exponent", str(d["SPECULAR_POWER"]) + " by squaring" if d.get("SPECULAR_POWER") else "exp2(e log2 rv)",
+         ("every specular material's, an integer" if d.get("SPECULAR_POWER") else
+          "specialise off, or the specular materials' exponents differ or are not integers in [1, 256]")
+         + " (SPECULAR_POWER, SPECULAR_CUTOFF)"),
         ("two-sided", onoff(d.get("TWO_SIDED")), "--two-sided / --no-two-sided (TWO_SIDED)"),
         ("AOVs", ", ".join(aovs) or "none",
          ("specialise off: both written" if not options.specialise else "--aov") + " (AOV_NORMAL, AOV_UV)"),

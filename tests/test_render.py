@@ -333,21 +333,35 @@ def test_empty_scene_renders_background():
     assert r.stats.leaves == 0
 
 
-def test_point_and_distant_lights_with_specular_match_numpy(teapot):
+@pytest.mark.parametrize("exponent", [40.0, 40.5, 1.0, 256.0])
+def test_point_and_distant_lights_with_specular_match_numpy(teapot, exponent):
+    """Also the specular power compiled in as products (an integer exponent: SPECULAR_POWER) and
+    in general (exp2(e log2 rv))."""
     import dataclasses
     from patchcl.scene import Light
     lights = (Light(kind="ambient", color=(0.2, 0.3, 0.4), intensity=0.5),
               Light(kind="distant", color=(1.0, 0.9, 0.8), intensity=0.7, to_light=(0.0, -0.6, 0.8)),
               Light(kind="point", color=(0.5, 1.0, 0.5), intensity=40.0, position=(2.0, -5.0, 6.0)),
               Light(kind="point", color=(1.0, 0.2, 0.2), intensity=20.0, position=(-4.0, -3.0, 1.0)))
-    scene = dataclasses.replace(teapot, lights=lights)
+    materials = [dataclasses.replace(m, exponent=exponent) for m in teapot.materials]
+    scene = dataclasses.replace(teapot, lights=lights, materials=materials)
     r = _render(scene, width=80, height=80, aovs=("uv",))
     assert r.stats.defines["N_POINT"] == 2 and r.stats.defines["N_DISTANT"] == 1
     assert r.stats.defines["HAS_SPECULAR"]
+    assert r.stats.defines["SPECULAR_POWER"] == (exponent if exponent == int(exponent) else 0)
     hit = r.alpha == 1
     color, _ = reference.shade(scene, r.patch[hit], r.uv[hit][:, 0].astype(np.float64),
                                r.uv[hit][:, 1].astype(np.float64))
     np.testing.assert_allclose(r.color[hit], color, atol=2e-4)
+
+
+def test_specular_power_is_compiled_in_only_for_one_integer_exponent():
+    from patchcl.device import specular_power
+    from patchcl.scene import Material
+    m = lambda e, ks=0.5: Material(name="m", exponent=e, ks=ks)
+    assert specular_power([m(40.0), m(40.0), m(7.5, ks=0.0)]) == 40   # a matte material's exponent is unused
+    assert specular_power([m(40.0), m(20.0)]) == 0 and specular_power([m(40.5)]) == 0
+    assert specular_power([m(257.0)]) == 0 and specular_power([m(0.5)]) == 0 and specular_power([]) == 0
 
 
 def test_one_sided_shading_leaves_back_faces_dark():
