@@ -109,7 +109,11 @@ def markdown(rows):
 
 
 def plot(rows, path):
-    import matplotlib
+    """Writes the plot; False (and no file) where matplotlib is not installed."""
+    try:
+        import matplotlib
+    except ImportError:
+        return False
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     fig, axes = plt.subplots(1, len(PLOTTED), figsize=(5 * len(PLOTTED), 4.2))
@@ -130,6 +134,7 @@ def plot(rows, path):
     axes[0].legend(title="Pareto front; o refine, x not; label t", fontsize=7, title_fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
+    return True
 
 
 def main(argv=None):
@@ -164,9 +169,11 @@ def main(argv=None):
         w.writeheader()
         w.writerows(rows)
     out.with_suffix(".md").write_text(markdown(rows) + "\n")
-    plot(rows, out.with_suffix(".png"))
+    plotted = plot(rows, out.with_suffix(".png"))
     print(markdown(rows))
-    print(f"wrote {out.with_suffix('.csv')}, {out.with_suffix('.md')}, {out.with_suffix('.png')}")
+    print(f"wrote {out.with_suffix('.csv')}, {out.with_suffix('.md')}"
+          + (f", {out.with_suffix('.png')}" if plotted else
+             f"; not {out.with_suffix('.png')}: the plot needs matplotlib (pip install matplotlib)"))
     return 0
 
 
