@@ -46,7 +46,9 @@ class DeviceError(RuntimeError):
     """No usable OpenCL device, or a kernel that does not build; the message says which and why."""
 
 
+@functools.lru_cache(maxsize=None)
 def kernel_dir():
+    """The folder of the kernel sources (importlib.resources: 0.1 ms a call, so asked once)."""
     return Path(str(importlib.resources.files("patchcl.kernels")))
 
 
