@@ -13,9 +13,10 @@ whatever the image size, and no work is ever dropped. Three counters (children a
 listed, halves classified) are read per chunk; arguments that stay for the frame are set once.
 
 Leaves go to a list of LEAF_LIST_CHUNKS * K items. When the next chunk could overflow it, and at the
-end, the host sorts the list by each leaf's least control-point depth (nearest first) and
-write_leaves runs over it in chunks of at most LEAF_CHUNK leaves, each followed by commit: hidden
-leaves then find their samples covered and skip Newton (early z).
+end, the host sorts the list by screen tile and, in each, by the leaf's least control-point depth
+(nearest first), so that hidden leaves find their samples covered and skip Newton (early z). On
+CPUs write_tiles then takes one tile a work-item, in four launches of tiles two apart; elsewhere
+write_leaves runs over the list in pieces of at most LEAF_CHUNK leaves, each followed by commit.
 """
 from dataclasses import dataclass, field
 import math

@@ -1,8 +1,9 @@
 /* Catmull's subdivision step (thesis chapters 2-4). bound_split, one pass over a chunk of the
-   worklist: bound each subpatch, then cull it, append it to the leaf list (a leaf), or split it in
-   two and append the halves to the pool. write_leaves, over the leaf list sorted front to back by
-   the host (the least depth of each leaf's control points): each leaf writes its samples into the
-   z-buffer, skipping those already behind a nearer key.
+   worklist, two levels deep: bound each subpatch, then cull it, append it to the leaf list (a
+   leaf), or split it in two and take the halves the same way, appending their halves to the pool.
+   Then, over the leaf list sorted by the host by screen tile and front to back in each (leaf_key),
+   each leaf writes its samples into the z-buffer, skipping those already behind a nearer key:
+   write_tiles (OWNED_TILES) a tile a work-item, write_leaves a leaf a work-item.
 
    Compile-time constants (host/device.py: kernel_defines):
      MAX_LEVEL       uint  most halvings of the parameter range in u and in v (u0, v0 fit 32 bits)
@@ -642,8 +643,8 @@ __kernel void bound_split(
     float near)
 {
     /* Counters, leaves and children gathered per work-group in local memory, then one global atomic
-       each. Against one global atomic per work-item, bound_split took 0.51x the time on PoCL at
-       1024x1024 (the 2 cores contending for the counters' cache lines). The frame is the same
+       each. Against one global atomic per work-item, bound_split took 0.38x to 0.54x the time on
+       PoCL at 1024x1024 (the 2 cores contending for the counters' cache lines). The frame is the same
        whatever order the children and leaves are appended in. */
     __local uint lstats[NCLASSES];
     __local uint lchildren, lleaves, lhalves, lbase, lleaf_base;

@@ -2,8 +2,11 @@
    each sample whose key a leaf of the chunk holds stores that leaf's hit record (patch, (u, v),
    levels) for the deferred shading pass. A later chunk's nearer leaf overwrites both.
 
+   Only where the leaves are written with atomics (OWNED_TILES 0, bound_split.cl: write_leaves);
+   write_tiles stores the records itself.
+
    Compile-time constants: LEAF_SAMPLES (slots per chunk item, see bound_split.cl), ZBUF_ATOMIC64
-   (see zbuffer.h). */
+   (see zbuffer.h), TARGET_CLWB (see target.h). */
 #include "target.h"
 #include "records.h"
 #include "zbuffer.h"

@@ -17,7 +17,8 @@
      TWO_SIDED     0|1   turn the normal towards the viewer before lighting
      AOV_NORMAL    0|1   write the unflipped world normal
      AOV_UV        0|1   write the piece index and the hit's (u, v) on it (the host maps them to
-                         the patch and its (u, v) in float64: host/render.py) */
+                         the patch and its (u, v) in float64: host/render.py)
+     SORT_TILE, TARGET_CLWB  see zbuffer.h (ZBUF_INDEX), target.h */
 #include "target.h"
 #include "records.h"
 #include "bezier.h"
