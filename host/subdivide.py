@@ -34,8 +34,12 @@ MIN_BUDGET_ITEMS = 4096  # the smallest pool worth launching kernels for
 POOL_MEMORY_FRACTION = 0.4  # of the device's global memory at most (the frame buffers take up to 0.5)
 LEAF_LIST_CHUNKS = 4  # the leaf list holds this many chunks' worth of leaves between sorts
 LEAF_CHUNK = 8192  # write_leaves takes at most this many leaves a launch (their slots: 76 MB at t = 16)
+BUCKET_GROUP = 256  # bucket_count, bucket_scatter, bucket_sort: the grid in multiples of this (the runtime
+                    # picks the work-group size)
+SORT_GROUP = 16  # bucket_sort's work-group: a few hundred tiles, of uneven work
 TILE_GROUP = 1  # write_tiles work-items per group: a colour has a few hundred tiles, of uneven work
-LEAF_BYTES = LEAF_RECORD.itemsize + 12  # a listed leaf, its sort key (8 bytes) and its place in the order
+LEAF_BYTES = LEAF_RECORD.itemsize + 24  # a listed leaf, its key (8 bytes), its rank in its tile (4), its
+                                        # key in its tile's range (8) and its place in the order (4)
 
 
 class RenderError(RuntimeError):
@@ -179,7 +183,12 @@ def subdivide(queue, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf_g,
     slots_g = None
     tile = programs["sort_tile"]   # the side of the tiles the leaf list is sorted by
     tiles_x = -(-ws // tile)
-    tiles_g = scratch_buffer(ctx, "tile_ranges", 8 * tiles_x * -(-hs // tile)) if owned else None
+    tiles_y = -(-hs // tile)
+    n_tiles = tiles_x * tiles_y
+    tile_count_g = scratch_buffer(ctx, "tile_count", 4 * n_tiles)
+    tile_start_g = scratch_buffer(ctx, "tile_start", 4 * n_tiles)
+    tile_end_g = scratch_buffer(ctx, "tile_end", 4 * n_tiles)
+    cl.enqueue_fill_buffer(queue, tile_count_g, np.uint32(0), 0, 4 * n_tiles)
     # children appended so far, leaves listed, halves classified (bound_split.cl)
     appended_g = cl.Buffer(ctx, mf.READ_WRITE, 12)
     cl.enqueue_fill_buffer(queue, appended_g, np.uint32(0), 0, 12)
@@ -187,6 +196,8 @@ def subdivide(queue, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf_g,
     leaves_g = scratch_buffer(ctx, "leaves", leaf_cap * LEAF_RECORD.itemsize)
     keys_g = scratch_buffer(ctx, "leaf_keys", leaf_cap * 8)
     order_g = scratch_buffer(ctx, "leaf_order", leaf_cap * 4)
+    rank_g = scratch_buffer(ctx, "leaf_rank", leaf_cap * 4)
+    tile_keys_g = scratch_buffer(ctx, "tile_keys", leaf_cap * 8)
     n_stats = len(STAT_NAMES) + len(EXTRA_STATS)
     stats_g = cl.Buffer(ctx, mf.READ_WRITE, 4 * n_stats)
     cl.enqueue_fill_buffer(queue, stats_g, np.uint32(0), 0, 4 * n_stats)
@@ -195,6 +206,9 @@ def subdivide(queue, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf_g,
     stats.events.append(("upload", cl.enqueue_copy(queue, pool_g, roots)))
 
     bound_split = programs["bound_split"].bound_split
+    bucket_count, bucket_scan, bucket_scatter, bucket_sort = (
+        getattr(programs["bound_split"], "bucket_" + name) for name in ("count", "scan", "scatter", "sort"))
+    scan_group = bucket_scan.get_work_group_info(cl.kernel_work_group_info.COMPILE_WORK_GROUP_SIZE, ctx.devices[0])[0]
     if owned:
         write_tiles = programs["bound_split"].write_tiles
     else:
@@ -212,9 +226,13 @@ def subdivide(queue, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf_g,
 
     def set_leaf_args():
         """The leaf kernels' arguments for the frame: set while the first chunk runs."""
+        bucket_count.set_args(keys_g, u32(0), tile_count_g, rank_g)
+        bucket_scan.set_args(tile_count_g, u32(n_tiles), tile_start_g, tile_end_g)
+        bucket_scatter.set_args(keys_g, u32(0), tile_start_g, rank_g, tile_keys_g)
+        bucket_sort.set_args(tile_keys_g, tile_start_g, tile_end_g, u32(n_tiles), order_g)
         if owned:
-            write_tiles.set_args(clip_g, leaves_g, order_g, tiles_g, u32(0), u32(0), zrec_g, zbuf_g, stats_g,
-                                 u32(ws), u32(hs), np.float32(near), world_g)
+            write_tiles.set_args(clip_g, leaves_g, order_g, tile_start_g, tile_end_g, u32(0), u32(0), zrec_g,
+                                 zbuf_g, stats_g, u32(ws), u32(hs), np.float32(near), world_g)
             return
         write_leaves.set_args(clip_g, leaves_g, order_g, u32(0), u32(0), None, zbuf_g, stats_g, u32(ws),
                               u32(hs), np.float32(near), world_g)
@@ -223,19 +241,26 @@ def subdivide(queue, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf_g,
             payload_min.set_args(leaves_g, order_g, u32(0), u32(0), None, zbuf_g)
 
     def write_listed(n):
-        """Sort the n listed leaves by tile, nearest first in each (bound_split.cl: leaf_key), and write
-        them, in chunks; empties the list."""
+        """Bucket the n listed leaves by tile, nearest first in each (bound_split.cl: leaf_key,
+        bucket_*), on the device, and write them; empties the list."""
         nonlocal slots_cap, slots_g
-        keys = np.empty(n, dtype=np.uint64)
-        cl.enqueue_copy(queue, keys, keys_g)
-        # Any order of equal keys gives the same frame; numpy's default argsort took 0.24x the
-        # time of its stable one here (17,000 keys: 0.28 ms).
-        order = np.argsort(keys).astype(np.uint32)
-        cl.enqueue_copy(queue, order_g, order)
+        gsize = _round_up(n, BUCKET_GROUP)
+        for kernel in (bucket_count, bucket_scatter):
+            kernel.set_arg(1, u32(n))
+        for kernel, size, local in ((bucket_count, gsize, None), (bucket_scan, scan_group, (scan_group,)),
+                                    (bucket_scatter, gsize, None), (bucket_sort, _round_up(n_tiles, SORT_GROUP), (SORT_GROUP,))):
+            stats.events.append(("leaf_sort", cl.enqueue_nd_range_kernel(queue, kernel, (size,), local)))
         cl.enqueue_fill_buffer(queue, appended_g, np.uint32(0), 4, 4)
         stats.leaf_sorts += 1
         if owned:
-            write_tiles_of(keys[order] >> np.uint64(32))
+            # write_tiles over the tiles of each colour (tx % 2, ty % 2), one launch each
+            for cy in range(min(2, tiles_y)):
+                for cx in range(min(2, tiles_x)):
+                    write_tiles.set_arg(5, u32(cx))
+                    write_tiles.set_arg(6, u32(cy))
+                    count = (tiles_x - cx + 1) // 2 * ((tiles_y - cy + 1) // 2)
+                    stats.events.append(("write_tiles", cl.enqueue_nd_range_kernel(
+                        queue, write_tiles, (_round_up(count, TILE_GROUP),), (TILE_GROUP,))))
             return
         step = min(max_chunk, LEAF_CHUNK)
         for first in range(0, n, step):
@@ -251,25 +276,6 @@ def subdivide(queue, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf_g,
                     kernel.set_arg(arg, u32(first))
                     kernel.set_arg(arg + 1, u32(k))
                     stats.events.append((kernel.function_name, cl.enqueue_nd_range_kernel(queue, kernel, (gsize,), (wg,))))
-
-    def write_tiles_of(tile):
-        """write_tiles over the sorted leaves (tile: each one's tile), the tiles of each colour
-        (tx % 2, ty % 2) in one launch."""
-        n = len(tile)
-        starts = np.flatnonzero(np.r_[True, tile[1:] != tile[:-1]])
-        ids = tile[starts].astype(np.int64)
-        colour = (ids % tiles_x & 1) | (ids // tiles_x & 1) << 1
-        by_colour = np.argsort(colour, kind="stable")
-        ranges = np.stack([starts, np.diff(np.r_[starts, n])], axis=1)[by_colour].astype(np.uint32)
-        cl.enqueue_copy(queue, tiles_g, ranges, is_blocking=False)
-        first = 0
-        for count in np.bincount(colour, minlength=4):
-            if count:
-                write_tiles.set_arg(4, u32(first))
-                write_tiles.set_arg(5, u32(count))
-                stats.events.append(("write_tiles", cl.enqueue_nd_range_kernel(
-                    queue, write_tiles, (_round_up(int(count), TILE_GROUP),), (TILE_GROUP,))))
-            first += int(count)
 
     def compact(current):
         """Move every segment, and the one being processed, down over the holes below them;

@@ -290,6 +290,7 @@ inline int classify(__global const clip_patch* patch, work_item it, uint ws, uin
 
 #define REFINE_ITERATIONS 12
 #define REFINE_STOP (REFINE_TOL / 64.0f)  /* a residual this small (samples) needs no more steps */
+#define HULL_MARGIN 0.01f  /* samples: beyond REFINE_TOL and the EDGE_TOL overhang (3e-5 of a leaf) */
 #define EDGE_TOL 1e-5f  /* a root this far (of the leaf) outside the leaf's rectangle is still its own,
                            clamped onto it; one farther out belongs to the neighbouring leaf (or
                            patch), whose bound holds the sample too and finds it there */
@@ -492,25 +493,58 @@ inline void write_leaf(const float X[16], const float Y[16], const float W[16], 
                 dv[0][3 * i + j] = q.x - p.x; dv[1][3 * i + j] = q.y - p.y; dv[2][3 * i + j] = q.z - p.z;
             }
         }
+    /* The samples worth Newton (early z and the hull test), in row order: those not already
+       holding a nearer key (the leaves arrive front to back, so most hidden ones find theirs
+       covered) and inside the two slabs that bound the projected control net across its u and
+       v directions (the net's convex hull holds the surface's projection where every w > 0),
+       widened by HULL_MARGIN so that no sample Newton would accept is left out. */
+    float nu_x = 0.0f, nu_y = 0.0f, nv_x = 0.0f, nv_y = 0.0f, lo_u = -INFINITY, hi_u = INFINITY, lo_v = -INFINITY,
+          hi_v = INFINITY;
+    if (wlo > 0.0f) {
+        float px[16], py[16];
+        for (int k = 0; k < 16; ++k) {
+            px[k] = X[k] / W[k] - x0;
+            py[k] = Y[k] / W[k] - y0;
+        }
+        /* normals of the chords along u (rows i = 0 to 3) and along v */
+        nu_y = (px[12] + px[15]) - (px[0] + px[3]); nu_x = -((py[12] + py[15]) - (py[0] + py[3]));
+        nv_y = (px[3] + px[15]) - (px[0] + px[12]); nv_x = -((py[3] + py[15]) - (py[0] + py[12]));
+        lo_u = hi_u = nu_x * px[0] + nu_y * py[0];
+        lo_v = hi_v = nv_x * px[0] + nv_y * py[0];
+        for (int k = 1; k < 16; ++k) {
+            float a = nu_x * px[k] + nu_y * py[k], b = nv_x * px[k] + nv_y * py[k];
+            lo_u = fmin(lo_u, a); hi_u = fmax(hi_u, a); lo_v = fmin(lo_v, b); hi_v = fmax(hi_v, b);
+        }
+        float mu = HULL_MARGIN * (fabs(nu_x) + fabs(nu_y)), mv = HULL_MARGIN * (fabs(nv_x) + fabs(nv_y));
+        lo_u -= mu; hi_u += mu; lo_v -= mv; hi_v += mv;
+    }
+    ushort cand[LEAF_SAMPLES];
+    int nc = 0, outside = 0, behind = 0;
+    /* without branches (the outcomes are unpredictable; with them the loop took 1.xx times as long) */
+    for (int k = 0, col = 0, row = 0; k < count; ++k, col = col + 1 < box.ni ? col + 1 : 0, row += !col) {
+        float a = nu_x * (float)col + nu_y * (float)row, b = nv_x * (float)col + nv_y * (float)row;
+        int in = a >= lo_u && a <= hi_u && b >= lo_v && b <= hi_v;
+        int open = zbuffer_depth_bits(zbuf, ZBUF_INDEX((uint)(box.i0 + col), (uint)(box.j0 + row), tiles_x)) >= nearest;
+        cand[nc] = (ushort)k;
+        nc += in & open;
+        outside += !in;
+        behind += in & !open;
+    }
+    *rejected += outside;
+    *occluded += behind;
     /* A folding leaf: each of its (at most 4) samples gets 8 starts spread over the rectangle and
-       keeps the nearest root found; otherwise the samples go in groups of 8, in row order. */
-    int groups = box.folds ? count : (count + 7) / 8;
+       keeps the nearest root found; otherwise the samples go in groups of 8. */
+    int groups = box.folds ? nc : (nc + 7) / 8;
     for (int q = 0; q < groups; ++q) {
         int k0 = box.folds ? q : 8 * q;
-        int8 k = box.folds ? (int8)(q) : k0 + (int8)(0, 1, 2, 3, 4, 5, 6, 7);
+        int lanes_used = box.folds ? 1 : min(8, nc - k0);
+        int K[8];
+        for (int l = 0; l < 8; ++l)
+            K[l] = cand[k0 + min(l, lanes_used - 1)];
+        int8 k = vload8(0, K);
         int8 col = k % box.ni, row = k / box.ni;
         uint I[8];
         vstore8(ZBUF_INDEX(convert_uint8(box.i0 + col), convert_uint8(box.j0 + row), tiles_x), 0, I);
-        int lanes_used = box.folds ? 1 : min(8, count - k0);
-        /* Early z: a group whose samples all hold nearer keys needs no Newton. The leaves arrive
-           front to back, so most hidden ones find their samples covered. */
-        int open = 0;
-        for (int l = 0; l < lanes_used && !open; ++l)
-            open = zbuffer_depth_bits(zbuf, I[l]) >= nearest;
-        if (!open) {
-            *occluded += lanes_used;
-            continue;
-        }
         lanes sx = convert_float8(col), sy = convert_float8(row);
         lanes a, b, s, t, depth, err;
         linear_start(Xc, Yc, Wc, sx, sy, &a, &b);
@@ -690,6 +724,76 @@ __kernel void bound_split(
             pool[lbase + my_child + k] = kids[k];
 }
 
+/* The leaf list bucketed by screen tile on the device, with no host round trip: bucket_count
+   counts the leaves of each tile (each leaf's rank among them on the way), bucket_scan turns the
+   counts into each tile's range of `order`, bucket_scatter puts each leaf's index at its rank in
+   its tile's range, and bucket_sort orders every range by leaf_key (nearest first). The leaves of
+   tile t are then order[tile_start[t] .. tile_end[t]). */
+__kernel void bucket_count(__global const ulong* leaf_keys, uint n, __global uint* tile_count, __global uint* rank)
+{
+    uint i = get_global_id(0);
+    if (i < n) rank[i] = atomic_inc(tile_count + (uint)(leaf_keys[i] >> 32));
+}
+
+#define BUCKET_SCAN_GROUP 64  /* bucket_scan's work-group (the host reads it from the kernel) */
+
+/* One work-group of BUCKET_SCAN_GROUP: tile_start the exclusive prefix sum of tile_count, tile_end
+   the inclusive one; tile_count back to 0 for the next list. */
+__kernel __attribute__((reqd_work_group_size(BUCKET_SCAN_GROUP, 1, 1))) void bucket_scan(
+    __global uint* tile_count, uint n_tiles, __global uint* tile_start, __global uint* tile_end)
+{
+    __local uint sums[BUCKET_SCAN_GROUP];
+    uint lid = get_local_id(0), per = (n_tiles + BUCKET_SCAN_GROUP - 1u) / BUCKET_SCAN_GROUP;
+    uint lo = min(lid * per, n_tiles), hi = min(lo + per, n_tiles), sum = 0u;
+    for (uint t = lo; t < hi; ++t) sum += tile_count[t];
+    sums[lid] = sum;
+    barrier(CLK_LOCAL_MEM_FENCE);
+    if (lid == 0)
+        for (uint k = 0, run = 0u; k < BUCKET_SCAN_GROUP; ++k) {
+            uint v = sums[k];
+            sums[k] = run;
+            run += v;
+        }
+    barrier(CLK_LOCAL_MEM_FENCE);
+    for (uint t = lo, run = sums[lid]; t < hi; ++t) {
+        tile_start[t] = run;
+        run += tile_count[t];
+        tile_end[t] = run;
+        tile_count[t] = 0u;
+    }
+}
+
+/* Each leaf at its rank in its tile's range of tile_keys, as (least depth bits << 32 | leaf index). */
+__kernel void bucket_scatter(__global const ulong* leaf_keys, uint n, __global const uint* tile_start,
+                             __global const uint* rank, __global ulong* tile_keys)
+{
+    uint i = get_global_id(0);
+    if (i < n) {
+        ulong key = leaf_keys[i];
+        tile_keys[tile_start[(uint)(key >> 32)] + rank[i]] = key << 32 | i;
+    }
+}
+
+/* One work-item per tile: its range of tile_keys sorted (Shell sort, gaps 3h + 1: depth, then leaf
+   index, so the same order whatever ranks bucket_count's atomics gave), the leaf indices to order. */
+__kernel void bucket_sort(__global ulong* tile_keys, __global const uint* tile_start,
+                          __global const uint* tile_end, uint n_tiles, __global uint* order)
+{
+    uint t = get_global_id(0);
+    if (t >= n_tiles) return;
+    uint lo = tile_start[t], n = tile_end[t] - lo, h = 1u;
+    __global ulong* a = tile_keys + lo;
+    while (h < n / 3u) h = 3u * h + 1u;
+    for (; h; h /= 3u)
+        for (uint i = h; i < n; ++i) {
+            ulong v = a[i];
+            uint j = i;
+            for (; j >= h && a[j - h] > v; j -= h) a[j] = a[j - h];
+            a[j] = v;
+        }
+    for (uint i = 0; i < n; ++i) order[lo + i] = (uint)a[i];
+}
+
 /* Leaf k of the sorted list: its control points again, then write_leaf. */
 inline void write_listed(__global const clip_patch* patches, __global const leaf_record* leaves, uint k,
                          __global const world_patch* world, uint ws, float near, __global ulong* zbuf,
@@ -713,7 +817,7 @@ inline void write_listed(__global const clip_patch* patches, __global const leaf
     } while (0)
 
 #if OWNED_TILES
-/* One work-item per screen tile of one colour: tiles (tx, ty) with the same tx % 2 and ty % 2. A
+/* One work-item per screen tile of one colour: tiles (tx, ty) with tx % 2 = cx and ty % 2 = cy. A
    leaf's box (at most MAX_LEAF_SIZE + 1 <= SORT_TILE samples a side) starts in its tile (leaf_key),
    so it reaches only into the tiles right of and below it, and no two work-items of a launch touch
    the same sample: the keys need no atomics, and each sample the leaf wins gets its hit record at
@@ -721,9 +825,10 @@ inline void write_listed(__global const clip_patch* patches, __global const leaf
 __kernel void write_tiles(
     __global const clip_patch* patches,  /* in: every patch, raster-homogeneous */
     __global const leaf_record* leaves,  /* in: the leaf list */
-    __global const uint* order,          /* in: the leaves sorted by tile, nearest first in each */
-    __global const uint2* tiles,         /* in: (first, count) in order of each tile, by colour */
-    uint first_tile, uint n_tiles,       /* this launch's tiles: [first_tile, first_tile + n_tiles) */
+    __global const uint* order,          /* in: the leaves by tile, nearest first in each (bucket_sort) */
+    __global const uint* tile_start,     /* in: tile t's leaves are order[tile_start[t] .. tile_end[t]) */
+    __global const uint* tile_end,
+    uint cx, uint cy,                    /* this launch's colour */
     __global hit_record* zrec,           /* out: the hit record of each sample a leaf wins */
     __global ulong* zbuf,                /* in/out: the z-buffer, ws * hs keys */
     __global uint* stats,                /* in/out: NSTATS counters */
@@ -731,12 +836,13 @@ __kernel void write_tiles(
     float near,
     __global const world_patch* world)   /* in: every patch, world axes, eye at the origin (normals) */
 {
-    uint i = get_global_id(0);
-    if (i >= n_tiles) return;
-    uint2 tile = tiles[first_tile + i];
-    uint n = 0u, rejected = 0u, occluded = 0u;
+    uint tiles_x = (ws + SORT_TILE - 1u) / SORT_TILE, tiles_y = (hs + SORT_TILE - 1u) / SORT_TILE;
+    uint half_x = (tiles_x - cx + 1u) / 2u, i = get_global_id(0);
+    uint tx = cx + 2u * (i % half_x), ty = cy + 2u * (i / half_x);
+    if (ty >= tiles_y) return;
+    uint t = ty * tiles_x + tx, n = 0u, rejected = 0u, occluded = 0u;
     float max_err = 0.0f;
-    for (uint k = tile.x; k < tile.x + tile.y; ++k)
+    for (uint k = tile_start[t]; k < tile_end[t]; ++k)
         write_listed(patches, leaves, order[k], world, ws, near, zbuf, zrec, &n, &rejected, &occluded, &max_err);
     __global uint* counters = stats;
     ADD_LEAF_STATS(n, rejected, occluded, max_err);
