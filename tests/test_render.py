@@ -294,6 +294,41 @@ def test_compaction_moves_segments_over_the_holes():
         assert np.array_equal(np.concatenate([pool[o:o + n] for o, n, _ in moved]), want)
 
 
+def test_leaf_buckets_match_a_numpy_sort(teapot):
+    """bucket_count, bucket_scan, bucket_scatter and bucket_sort (bound_split.cl) against numpy: the
+    leaves of each tile in order[tile_start[t] .. tile_end[t]), by least depth and then index, on
+    random keys with ties, empty tiles and one tile of 5,000 leaves (Shell sort's larger gaps)."""
+    import pyopencl as cl
+    dev = patchcl.device.select_device(None)
+    ctx, queue = patchcl.device.context_for(dev)
+    defines = patchcl.device.kernel_defines(teapot, patchcl.RenderOptions(), True, cpu=True)
+    prog = patchcl.device.get_kernels(ctx, "bound_split", defines)
+    rng = np.random.default_rng(3)
+    n_tiles = 700
+    tile = np.concatenate([rng.integers(0, n_tiles, 20000), np.full(5000, 123)]).astype(np.uint64)
+    depth = rng.integers(0x3f000000, 0x3f000000 + 300, len(tile)).astype(np.uint64)  # many equal depths
+    keys = tile << np.uint64(32) | depth
+    mf = cl.mem_flags
+    keys_g = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=keys)
+    count_g = cl.Buffer(ctx, mf.READ_WRITE | mf.COPY_HOST_PTR, hostbuf=np.zeros(n_tiles, np.uint32))
+    start_g, end_g = (cl.Buffer(ctx, mf.READ_WRITE, 4 * n_tiles) for _ in range(2))
+    rank_g, order_g = (cl.Buffer(ctx, mf.READ_WRITE, 4 * len(keys)) for _ in range(2))
+    tile_keys_g = cl.Buffer(ctx, mf.READ_WRITE, 8 * len(keys))
+    n, u32 = len(keys), np.uint32
+    prog.bucket_count(queue, (n,), None, keys_g, u32(n), count_g, rank_g)
+    prog.bucket_scan(queue, (64,), (64,), count_g, u32(n_tiles), start_g, end_g)
+    prog.bucket_scatter(queue, (n,), None, keys_g, u32(n), start_g, rank_g, tile_keys_g)
+    prog.bucket_sort(queue, (n_tiles,), None, tile_keys_g, start_g, end_g, u32(n_tiles), order_g)
+    order, start, end, count = (np.empty(k, np.uint32) for k in (n, n_tiles, n_tiles, n_tiles))
+    for host, dev_buf in ((order, order_g), (start, start_g), (end, end_g), (count, count_g)):
+        cl.enqueue_copy(queue, host, dev_buf)
+    sizes = np.bincount(tile.astype(np.int64), minlength=n_tiles)
+    assert np.array_equal(end - start, sizes) and np.array_equal(start, np.r_[0, np.cumsum(sizes)[:-1]])
+    assert not count.any()                                   # reset for the next list
+    want = np.lexsort((np.arange(n), depth, tile))           # by tile, then depth, then index
+    assert np.array_equal(order, want)
+
+
 @pytest.mark.parametrize("owned, budget_mib", [(True, 0.15), (False, 1.0)])
 def test_tiny_budget_gives_the_identical_image(teapot, monkeypatch, owned, budget_mib):
     """Both ways of writing leaves (write_tiles, CPUs; write_leaves and commit in pieces, GPUs),
