@@ -13,10 +13,11 @@ whatever the image size, and no work is ever dropped. Three counters (children a
 listed, halves classified) are read per chunk; arguments that stay for the frame are set once.
 
 Leaves go to a list of LEAF_LIST_CHUNKS * K items. When the next chunk could overflow it, and at the
-end, the host sorts the list by screen tile and, in each, by the leaf's least control-point depth
-(nearest first), so that hidden leaves find their samples covered and skip Newton (early z). On
-CPUs write_tiles then takes one tile a work-item, in four launches of tiles two apart; elsewhere
-write_leaves runs over the list in pieces of at most LEAF_CHUNK leaves, each followed by commit.
+end, the device buckets the list by screen tile and orders each tile's leaves by their least
+control-point depth (nearest first; bound_split.cl: bucket_*), with no host round trip, so that
+hidden leaves find their samples covered and skip Newton (early z). On CPUs write_tiles then takes
+one tile a work-item, in four launches of tiles two apart; elsewhere write_leaves runs over the
+list in pieces of at most LEAF_CHUNK leaves, each followed by commit.
 """
 from dataclasses import dataclass, field
 import math

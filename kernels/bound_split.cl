@@ -1,8 +1,9 @@
 /* Catmull's subdivision step (thesis chapters 2-4). bound_split, one pass over a chunk of the
    worklist, two levels deep: bound each subpatch, then cull it, append it to the leaf list (a
    leaf), or split it in two and take the halves the same way, appending their halves to the pool.
-   Then, over the leaf list sorted by the host by screen tile and front to back in each (leaf_key),
-   each leaf writes its samples into the z-buffer, skipping those already behind a nearer key:
+   Then the leaf list is bucketed by screen tile, front to back in each (leaf_key, bucket_*), and
+   each leaf writes its samples into the z-buffer, skipping those outside its net's slabs or
+   already behind a nearer key:
    write_tiles (OWNED_TILES) a tile a work-item, write_leaves a leaf a work-item.
 
    Compile-time constants (host/device.py: kernel_defines):
@@ -520,7 +521,7 @@ inline void write_leaf(const float X[16], const float Y[16], const float W[16], 
     }
     ushort cand[LEAF_SAMPLES];
     int nc = 0, outside = 0, behind = 0;
-    /* without branches (the outcomes are unpredictable; with them the loop took 1.xx times as long) */
+    /* without branches: the outcomes are unpredictable */
     for (int k = 0, col = 0, row = 0; k < count; ++k, col = col + 1 < box.ni ? col + 1 : 0, row += !col) {
         float a = nu_x * (float)col + nu_y * (float)row, b = nv_x * (float)col + nv_y * (float)row;
         int in = a >= lo_u && a <= hi_u && b >= lo_v && b <= hi_v;
@@ -726,9 +727,10 @@ __kernel void bound_split(
 
 /* The leaf list bucketed by screen tile on the device, with no host round trip: bucket_count
    counts the leaves of each tile (each leaf's rank among them on the way), bucket_scan turns the
-   counts into each tile's range of `order`, bucket_scatter puts each leaf's index at its rank in
-   its tile's range, and bucket_sort orders every range by leaf_key (nearest first). The leaves of
-   tile t are then order[tile_start[t] .. tile_end[t]). */
+   counts into each tile's ranges, bucket_scatter puts each leaf at its rank in its tile's range of
+   tile_keys, and bucket_sort orders every range (nearest first) into `order`. The leaves of tile t
+   are then order[tile_start[t] .. tile_end[t]) (the host's argsort it replaces left the device
+   idle about 2.2 ms at 1024x1024; these take 0.5-0.7 ms). */
 __kernel void bucket_count(__global const ulong* leaf_keys, uint n, __global uint* tile_count, __global uint* rank)
 {
     uint i = get_global_id(0);
@@ -775,7 +777,8 @@ __kernel void bucket_scatter(__global const ulong* leaf_keys, uint n, __global c
 }
 
 /* One work-item per tile: its range of tile_keys sorted (Shell sort, gaps 3h + 1: depth, then leaf
-   index, so the same order whatever ranks bucket_count's atomics gave), the leaf indices to order. */
+   index, so the same order whatever ranks bucket_count's atomics gave), the leaf indices to order.
+   Shell sort in place since a tile holds tens to hundreds of leaves (at most 348 at 1024x1024). */
 __kernel void bucket_sort(__global ulong* tile_keys, __global const uint* tile_start,
                           __global const uint* tile_end, uint n_tiles, __global uint* order)
 {

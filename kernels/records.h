@@ -92,9 +92,10 @@ typedef struct {
 #define CLS_OVERFLOW    9   /* children that did not fit the pool (the host prevents this) */
 #define NCLASSES        10
 #define STAT_SAMPLES    10  /* samples written (a leaf may write several, or with REFINE none) */
-#define STAT_REJECTED   11  /* REFINE: samples in a leaf's bound that its surface does not reach */
-#define STAT_OCCLUDED   12  /* REFINE: samples in a leaf's bound skipped, 8 at a time, because the
-                               z-buffer already held a key nearer than any point of the leaf */
+#define STAT_REJECTED   11  /* REFINE: samples in a leaf's bound that its surface does not reach
+                               (outside its net's slabs, or no Newton root on the leaf) */
+#define STAT_OCCLUDED   12  /* REFINE: samples in a leaf's bound skipped because the z-buffer
+                               already held a key nearer than any point of the leaf */
 #define STAT_MAX_ERROR  13  /* float bits of the largest screen distance, in samples, between a written
                                sample and the projection of the surface point recorded for it */
 #define NSTATS          14
