@@ -518,14 +518,24 @@ inline void write_leaf(const float X[16], const float Y[16], const float W[16], 
         }
         float mu = HULL_MARGIN * (fabs(nu_x) + fabs(nu_y)), mv = HULL_MARGIN * (fabs(nv_x) + fabs(nv_y));
         lo_u -= mu; hi_u += mu; lo_v -= mv; hi_v += mv;
+        if (!isfinite(lo_u + hi_u + lo_v + hi_v + nu_x + nu_y + nv_x + nv_y)) {  /* w near 0: no test */
+            nu_x = nu_y = nv_x = nv_y = 0.0f;
+            lo_u = lo_v = -INFINITY; hi_u = hi_v = INFINITY;
+        }
     }
     ushort cand[LEAF_SAMPLES];
     int nc = 0, outside = 0, behind = 0;
-    /* without branches: the outcomes are unpredictable */
+    /* without branches on CPUs (the outcomes are unpredictable); elsewhere the z-buffer is read
+       (atomically) only inside the slabs */
     for (int k = 0, col = 0, row = 0; k < count; ++k, col = col + 1 < box.ni ? col + 1 : 0, row += !col) {
         float a = nu_x * (float)col + nu_y * (float)row, b = nv_x * (float)col + nv_y * (float)row;
         int in = a >= lo_u && a <= hi_u && b >= lo_v && b <= hi_v;
-        int open = zbuffer_depth_bits(zbuf, ZBUF_INDEX((uint)(box.i0 + col), (uint)(box.j0 + row), tiles_x)) >= nearest;
+        uint sample = ZBUF_INDEX((uint)(box.i0 + col), (uint)(box.j0 + row), tiles_x);
+#if OWNED_TILES
+        int open = zbuffer_depth_bits(zbuf, sample) >= nearest;
+#else
+        int open = in && zbuffer_depth_bits(zbuf, sample) >= nearest;
+#endif
         cand[nc] = (ushort)k;
         nc += in & open;
         outside += !in;
