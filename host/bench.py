@@ -172,9 +172,11 @@ def _iqr(xs):
 
 
 def frame_buffer_bytes(width, height, defines):
-    """Device frame buffers of one render: 8 B z-buffer key + 32 B hit record + 12 B colour +
-    4 B alpha + 4 B depth per sample, + 12 B per AOV written (normal; patch and uv)."""
-    per = 8 + HIT_RECORD.itemsize + 12 + 4 + 4 + 12 * (bool(defines.get("AOV_NORMAL")) + bool(defines.get("AOV_UV")))
+    """Device frame buffers of one render: 8 B z-buffer key (+ 32 B hit record where the shading is
+    deferred: not OWNED_TILES) + 12 B colour + 4 B alpha + 4 B depth per sample, + 12 B per AOV
+    written (normal; patch and uv)."""
+    per = (8 + (0 if defines.get("OWNED_TILES") else HIT_RECORD.itemsize) + 12 + 4 + 4
+           + 12 * (bool(defines.get("AOV_NORMAL")) + bool(defines.get("AOV_UV"))))
     return width * height * per
 
 

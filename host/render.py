@@ -3,7 +3,8 @@
 The stages, each owned by a host module mirroring a kernel file:
   patches.py   world patches -> raster-homogeneous (X, Y, W) and eye-relative world, float64 -> float32
   subdivide.py kernels/bound_split.cl + sample.cl: Catmull subdivision into the 64-bit z-buffer
-  shade.py     kernels/shade.cl: deferred shading of each pixel's winning record
+  shade.py     kernels/shade.cl, shading.h: the outputs; on CPUs write_tiles shades each sample it
+               wins at once (after clear_frame), elsewhere shade reads each pixel's winning record
 """
 from dataclasses import dataclass, field
 import sys
@@ -18,7 +19,7 @@ from .camera import make_view
 from .options import RenderOptions
 from .patches import make_pieces, to_clip, to_world
 from .records import HIT_RECORD
-from .shade import shade
+from .shade import clear_frame, output_planes, read_outputs, shade, shading_args
 from .subdivide import RenderError, collect_counts, subdivide
 
 MAX_FRAME_BYTES_FRACTION = 0.5  # of the device's global memory, for the frame buffers
@@ -137,9 +138,11 @@ def render(scene, options=None):
     if not abs(scene.camera.near) < float(np.finfo(np.float32).max):
         raise RenderError(f"camera.near {scene.camera.near:g} is beyond float32 range")
     dev = devmod.select_device(options.device)
+    cpu = bool(dev.type & cl.device_type.CPU)   # write_tiles shades as it writes: no hit records
     n = width * height
     tiled = _tiled_samples(width, height, devmod.SORT_TILE)   # the z-buffer's samples, whole tiles
-    frame_bytes = tiled * (8 + HIT_RECORD.itemsize) + n * (16 + 4 + 12 * (len(options.aovs) if options.specialise else 2))
+    frame_bytes = (tiled * (8 + (0 if cpu else HIT_RECORD.itemsize))
+                   + n * (16 + 4 + 12 * (len(options.aovs) if options.specialise else 2)))
     limit = min(dev.global_mem_size * MAX_FRAME_BYTES_FRACTION, dev.max_mem_alloc_size * 4)
     if frame_bytes > limit or tiled * HIT_RECORD.itemsize > dev.max_mem_alloc_size or tiled >= 2**32:
         raise RenderError(f"a {width}x{height} image needs {frame_bytes / 2**30:.2f} GiB of frame buffers; "
@@ -154,7 +157,7 @@ def render(scene, options=None):
     host_ms = 1e3 * (time.perf_counter() - t0)
     t_build = time.perf_counter()
     ctx, queue = devmod.context_for(dev)
-    defines = devmod.kernel_defines(scene, options, atomic64, cpu=bool(dev.type & cl.device_type.CPU),
+    defines = devmod.kernel_defines(scene, options, atomic64, cpu=cpu,
                                     relaxed=devmod.has_relaxed_loads(dev), clwb=devmod.adds_clwb(dev))
     programs = {name: devmod.get_kernels(ctx, name, defines) for name in ("bound_split", "sample", "shade")}
     programs["atomic64"] = atomic64
@@ -176,22 +179,30 @@ def render(scene, options=None):
         events.append(("upload", cl.enqueue_copy(queue, clip_g, clip_np, is_blocking=False)))
     tiled = _tiled_samples(width, height, defines["SORT_TILE"])
     zbuf_g = devmod.scratch_buffer(ctx, "zbuf", 8 * tiled)
-    zrec_g = devmod.scratch_buffer(ctx, "zrec", HIT_RECORD.itemsize * tiled)
-    events.append(("clear", cl.enqueue_fill_buffer(queue, zbuf_g, np.uint8(0xFF), 0, 8 * tiled)))
+    images, outputs_g = output_planes(queue, defines, width, height)
+    owned = defines["OWNED_TILES"]
+    zrec_g = None if owned else devmod.scratch_buffer(ctx, "zrec", HIT_RECORD.itemsize * tiled)
+    if owned:
+        events.append(("clear", clear_frame(queue, programs["shade"], zbuf_g, scene, width, height, outputs_g)))
+    else:
+        events.append(("clear", cl.enqueue_fill_buffer(queue, zbuf_g, np.uint8(0xFF), 0, 8 * tiled)))
 
     world_g = cl.Buffer(ctx, mf.READ_ONLY, max(1, world_np.nbytes))
     if len(world_np):
         events.append(("upload", cl.enqueue_copy(queue, world_g, world_np, is_blocking=False)))
+    shading = shading_args(ctx, scene, pieces, view)
     sub = subdivide(queue, programs, clip_g, world_g, len(clip_np), width, height, view.near,
-                    zbuf_g, zrec_g, options)
-    images, shade_events = shade(queue, programs["shade"], defines, zbuf_g, zrec_g, world_g,
-                                 pieces, scene, view)
+                    zbuf_g, zrec_g, shading + tuple(outputs_g.values()), options)
+    if not owned:
+        events.append(("shade", shade(queue, programs["shade"], zbuf_g, zrec_g, world_g, scene, width, height,
+                                      shading, outputs_g)))
+    images, read_events = read_outputs(queue, images, outputs_g)
     collect_counts(sub)
     total_ms = host_ms + 1e3 * (time.perf_counter() - t0)
     devmod.release_buffers(devmod.KEEP_BUFFER_BYTES)
 
     stage_ms, launches = {}, {}
-    for stage, ev in events + sub.events + shade_events:
+    for stage, ev in events + sub.events + read_events:
         stage_ms[stage] = stage_ms.get(stage, 0.0) + 1e-6 * (ev.profile.end - ev.profile.start)
         launches[stage] = launches.get(stage, 0) + 1
     # alpha is 0 or 1: counted as integers, 0.13x the time of counting the floats (1.5 ms at 1024x1024)

@@ -1,5 +1,6 @@
-"""Host side of kernels/shade.cl: materials and lights to the device, and the output buffers
-(only those a render asks for)."""
+"""Host side of kernels/shade.cl and kernels/shading.h: materials and lights to the device, the
+output buffers (only those a render asks for), the frame's clear (CPUs, where write_tiles shades)
+or the deferred shading pass (GPUs), and the outputs read back."""
 import numpy as np
 import pyopencl as cl
 
@@ -32,13 +33,33 @@ def light_records(lights, eye):
     return ambient, packed
 
 
-def shade(queue, program, defines, zbuf_g, zrec_g, world_g, pieces, scene, view):
-    """Shade every pixel. Returns ({output name: numpy array [row][column][...]}, [(stage, event)])."""
+def output_planes(queue, defines, w, h):
+    """The output planes a render asks for: ({name: numpy array [row][column][...] float32}, {name:
+    buffer}), in the order of the kernels' OUTPUT_ARGS (kernels/shading.h): color (3), alpha, depth,
+    then normal (3) and patch_uv (3: piece, u, v) where AOV_NORMAL, AOV_UV."""
     ctx = queue.context
+    outputs = {"color": (3,), "alpha": (), "depth": ()}
+    if defines["AOV_NORMAL"]:
+        outputs["normal"] = (3,)
+    if defines["AOV_UV"]:
+        outputs["patch_uv"] = (3,)
+    # On a device sharing the host's memory (PoCL) the kernels write straight into the result arrays
+    # (CL_MEM_USE_HOST_PTR over page-aligned arrays; mapping them for reading copies nothing):
+    # 20 MB of copying at 1024x1024 saved. Elsewhere the planes are device buffers read back.
+    zero_copy = _host_unified(queue.device)
+    result = {name: _page_aligned((h, w) + shape) if zero_copy else np.empty((h, w) + shape, np.float32)
+              for name, shape in outputs.items()}
     mf = cl.mem_flags
-    w, h = view.width, view.height
-    n = w * h
-    events = []
+    if zero_copy:
+        buffers = {name: cl.Buffer(ctx, mf.WRITE_ONLY | mf.USE_HOST_PTR, hostbuf=a) for name, a in result.items()}
+    else:
+        buffers = {name: scratch_buffer(ctx, name, a.nbytes) for name, a in result.items()}
+    return result, buffers
+
+
+def shading_args(ctx, scene, pieces, view):
+    """The kernels' SHADING_ARGS (kernels/shading.h) for a frame: materials and lights on the device."""
+    mf = cl.mem_flags
 
     def upload(array):
         array = np.ascontiguousarray(array)
@@ -46,38 +67,41 @@ def shade(queue, program, defines, zbuf_g, zrec_g, world_g, pieces, scene, view)
             array = np.zeros(1, dtype=array.dtype)
         return cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=array)
 
-    material_g = upload(scene.patch_material[pieces.patch].astype(np.uint32))
-    materials_g = upload(material_records(scene.materials))
     ambient, lights = light_records(scene.lights, view.eye)
-    lights_g = upload(lights)
+    axes = [np.append(row, 0.0).astype(np.float32) for row in view.camera_from_world[:3, :3]]
+    return (upload(scene.patch_material[pieces.patch].astype(np.uint32)), upload(material_records(scene.materials)),
+            upload(lights), np.int32(sum(l.kind == "distant" for l in scene.lights)),
+            np.int32(sum(l.kind == "point" for l in scene.lights)), ambient, np.float32(view.focal_px), *axes)
+
+
+def _background(scene):
     background = np.zeros(4, dtype=np.float32)
     background[:3] = scene.background
+    return background
 
-    outputs = {"color": (3,), "alpha": (), "depth": ()}
-    if defines["AOV_NORMAL"]:
-        outputs["normal"] = (3,)
-    if defines["AOV_UV"]:
-        outputs["patch_uv"] = (3,)
-    # On a device sharing the host's memory (PoCL) the kernel writes straight into the result arrays
-    # (CL_MEM_USE_HOST_PTR over page-aligned arrays; mapping them for reading copies nothing):
-    # 20 MB of copying at 1024x1024 saved. Elsewhere the planes are device buffers read back.
-    zero_copy = _host_unified(queue.device)
-    result = {name: _page_aligned((h, w) + shape) if zero_copy else np.empty((h, w) + shape, np.float32)
-              for name, shape in outputs.items()}
-    if zero_copy:
-        buffers = {name: cl.Buffer(ctx, mf.WRITE_ONLY | mf.USE_HOST_PTR, hostbuf=a) for name, a in result.items()}
-    else:
-        buffers = {name: scratch_buffer(ctx, name, a.nbytes) for name, a in result.items()}
-    axes = [np.append(row, 0.0).astype(np.float32) for row in view.camera_from_world[:3, :3]]
+
+def clear_frame(queue, program, zbuf_g, scene, w, h, buffers):
+    """Every key empty and every pixel the background (where write_tiles shades as it writes).
+    Returns the launch's event."""
+    return launch(queue, program.clear_frame, (-(-w // 8), h), None, zbuf_g, _background(scene), np.uint32(w),
+                  np.uint32(h), *buffers.values())
+
+
+def shade(queue, program, zbuf_g, zrec_g, world_g, scene, w, h, shading, buffers):
+    """Shade every pixel from its winning hit record (deferred, where the leaves leave records).
+    Returns the launch's event."""
     kmax = kernel_work_group_limit(program.shade, queue.device)
     lx = min(16, kmax)
     ly = max(1, min(4, kmax // lx))
-    events.append(("shade", launch(
-        queue, program.shade, (-(-w // lx) * lx, -(-h // ly) * ly), (lx, ly), zbuf_g, zrec_g, world_g, material_g, materials_g, lights_g,
-        np.int32(sum(l.kind == "distant" for l in scene.lights)),
-        np.int32(sum(l.kind == "point" for l in scene.lights)), ambient, background, np.uint32(w), np.uint32(h),
-        np.float32(view.focal_px), *axes, *buffers.values())))
-    maps = []
+    return launch(queue, program.shade, (-(-w // lx) * lx, -(-h // ly) * ly), (lx, ly), zbuf_g, zrec_g, world_g,
+                  _background(scene), np.uint32(w), np.uint32(h), *shading, *buffers.values())
+
+
+def read_outputs(queue, result, buffers):
+    """The output planes into host memory once the kernels have written them: (result, [(stage,
+    event)])."""
+    zero_copy = _host_unified(queue.device)
+    events, maps = [], []
     for name, a in result.items():
         if zero_copy:
             mapped, ev = cl.enqueue_map_buffer(queue, buffers[name], cl.map_flags.READ, 0, a.shape, a.dtype)

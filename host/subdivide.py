@@ -142,9 +142,11 @@ def compaction(segments):
     return moved, moves
 
 
-def subdivide(queue, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf_g, zrec_g, options):
-    """Run Catmull subdivision of every patch into the z-buffer (zbuf_g: ws*hs keys, zrec_g: records);
-    clip_g and world_g: the patches raster-homogeneous and in world axes (for the normals).
+def subdivide(queue, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf_g, zrec_g, frame_args, options):
+    """Run Catmull subdivision of every patch into the z-buffer (zbuf_g: ws*hs keys, zrec_g: hit
+    records for commit, None where write_tiles shades as it writes); clip_g and world_g: the patches
+    raster-homogeneous and in world axes (for the normals); frame_args: write_tiles' SHADING_ARGS and
+    OUTPUT_ARGS (kernels/shading.h).
 
     Returns SubdivisionStats. Raises BudgetError if the budget holds less than the work needs."""
     ctx = queue.context
@@ -232,8 +234,8 @@ def subdivide(queue, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf_g,
         bucket_scatter.set_args(keys_g, u32(0), tile_start_g, rank_g, tile_keys_g)
         bucket_sort.set_args(tile_keys_g, tile_start_g, tile_end_g, u32(n_tiles), order_g)
         if owned:
-            write_tiles.set_args(clip_g, leaves_g, order_g, tile_start_g, tile_end_g, u32(0), u32(0), zrec_g,
-                                 zbuf_g, stats_g, u32(ws), u32(hs), np.float32(near), world_g)
+            write_tiles.set_args(clip_g, leaves_g, order_g, tile_start_g, tile_end_g, u32(0), u32(0), zbuf_g,
+                                 stats_g, u32(ws), u32(hs), np.float32(near), world_g, *frame_args)
             return
         write_leaves.set_args(clip_g, leaves_g, order_g, u32(0), u32(0), None, zbuf_g, stats_g, u32(ws),
                               u32(hs), np.float32(near), world_g)

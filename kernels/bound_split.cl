@@ -40,6 +40,11 @@
 #include "records.h"
 #include "bezier.h"
 #include "zbuffer.h"
+/* Newton, the normals and (write_tiles) shading run on 8 samples at once, a lane each (SIMD even
+   where the compiler does not vectorise across work-items). */
+typedef float8 lanes;
+typedef int8 lane_mask;
+#include "shading.h"
 
 /* Screen extent along u and along v: the longest row of the projected control net in each direction. */
 inline int split_along_u(const float x[16], const float y[16])
@@ -306,9 +311,6 @@ inline int classify(__global const clip_patch* patch, work_item it, uint ws, uin
    or from its fourth point on, 3/4 of the leaf outside its rectangle (a miss).
    Sets s, t, the depth W(s, t) and the residual in samples at the last point evaluated; returns
    the lanes (-1) that converged onto the part of the patch in front of the near plane. */
-typedef float8 lanes;
-typedef int8 lane_mask;
-
 inline void bernstein3_d8(lanes t, lanes B[4], lanes D[4])
 {
     lanes s = 1.0f - t;
@@ -398,8 +400,9 @@ inline lane_mask refine8(const float X[16], const float Y[16], const float W[16]
 /* The unit normal normalize(dP/du x dP/dv) of the world patch at (u, v), one point per lane, from
    its difference nets du (3 x 4: rows i + 1 minus i) and dv (4 x 3) as in bezier.h: evaluate_jet
    and surface_normal (the same float32 precision as evaluating the patch in shading); 0 where the
-   cross product vanishes against the tangents (a collapsed edge: shading takes the limit there). */
-inline void world_normal8(const float du[3][12], const float dv[3][12], lanes u, lanes v, lanes n[3])
+   cross product vanishes against the tangents (a collapsed edge: shading takes the limit there).
+   Returns the lanes (-1) where it does not vanish. */
+inline lane_mask world_normal8(const float du[3][12], const float dv[3][12], lanes u, lanes v, lanes n[3])
 {
     lanes su = 1.0f - u, sv = 1.0f - v;
     lanes Bu[4] = {su * su * su, 3.0f * u * su * su, 3.0f * u * u * su, u * u * u};
@@ -426,36 +429,57 @@ inline void world_normal8(const float du[3][12], const float dv[3][12], lanes u,
                                          * (pv[0] * pv[0] + pv[1] * pv[1] + pv[2] * pv[2]));
     lanes k = select((lanes)0.0f, rsqrt(nn), ok);
     for (int c = 0; c < 3; ++c) n[c] *= k;
+    return ok;
 }
 
-/* What write_leaf writes beside the keys: with OWNED_TILES the hit records of the samples it wins
-   (no other work-item writes them meanwhile); else its slots, for commit. */
+/* Where write_leaf writes beside the keys: with OWNED_TILES the outputs of the samples it wins,
+   shaded at once (no other work-item writes them meanwhile: no hit records, no deferred shading
+   pass); else its slots, for commit. */
 #if OWNED_TILES
-typedef hit_record leaf_out;
+typedef struct {
+    shading sh;
+    frame_outputs o;
+} frame_sink;
+typedef const frame_sink* leaf_out;
 #else
-typedef leaf_slot leaf_out;
+typedef __global leaf_slot* leaf_out;
 #endif
 
-/* One sample's key (depth bits, payload) and, if it goes in, its hit record (OWNED_TILES) or slot;
-   n counts the slots. */
-inline void write_sample(__global ulong* zbuf, __global leaf_out* out, uint* n, work_item it, item_rect rect,
-                         uint payload, uint sample, uint depth_bits, float s, float t, float nx, float ny, float nz)
+/* One sample's key (depth bits, payload) and, if it goes in, its pixel's outputs (OWNED_TILES:
+   colour col, the normal and the hit's (u, v)) or its slot; n counts the slots. */
+inline void write_sample(__global ulong* zbuf, leaf_out out, uint* n, work_item it, item_rect rect,
+                         uint payload, uint sample, uint depth_bits, float s, float t, float nx, float ny, float nz,
+                         uint pixel, float cr, float cg, float cb)
 {
 #if OWNED_TILES
-    if (zbuffer_write_owned(zbuf, sample, depth_bits, payload))
-        out[sample] = hit_at(it, rect, s, t, nx, ny, nz);
+    if (zbuffer_write_owned(zbuf, sample, depth_bits, payload)) {
+        hit_record h = hit_at(it, rect, s, t, nx, ny, nz);
+        write_pixel(&out->o, pixel, (float3)(cr, cg, cb), as_float(depth_bits), (float3)(nx, ny, nz), it.patch,
+                    clamp(h.u, 0.0f, 1.0f), clamp(h.v, 0.0f, 1.0f));
+    }
 #else
     if (zbuffer_write(zbuf, sample, depth_bits, payload))
         out[(*n)++] = (leaf_slot){sample, depth_bits, s, t, {nx, ny, nz}, 0u};
 #endif
 }
 
+#if OWNED_TILES
+/* The world patch's control points, eye at the origin, as float3. */
+inline void world_points(__global const world_patch* p, float3 c[16])
+{
+    for (int k = 0; k < 16; ++k) c[k] = (float3)(p->x[k], p->y[k], p->z[k]);
+}
+#endif
+
 /* Write a leaf's samples into the z-buffer, and those not already behind a nearer key into its
    out (leaf_out); counts the samples written, rejected and (REFINE) occluded. */
 inline void write_leaf(const float X[16], const float Y[16], const float W[16], sample_box box,
                        work_item it, __global const world_patch* world, uint ws, float near, __global ulong* zbuf,
-                       __global leaf_out* out, uint* written, uint* rejected, uint* occluded, float* max_err)
+                       leaf_out out, uint* written, uint* rejected, uint* occluded, float* max_err)
 {
+#if OWNED_TILES
+    const material m = out->sh.materials[out->sh.patch_material[it.patch]];
+#endif
     uint payload = item_hash(it.patch, it.u0, it.v0, it.levels);
     item_rect rect = rect_of(it);
     uint tiles_x = (ws + SORT_TILE - 1u) / SORT_TILE;
@@ -570,12 +594,32 @@ inline void write_leaf(const float X[16], const float Y[16], const float W[16], 
         t = clamp(t, 0.0f, 1.0f);
         /* The hit's (u, v) on the patch, as commit records it, and the normal there. */
         lanes nw[3];
-        world_normal8(du, dv, rect.u0 + s * rect.su, rect.v0 + t * rect.sv, nw);
-        lanes nx = nw[0], ny = nw[1], nz = nw[2];
-        float S[8], T[8], D[8], E[8], NX[8], NY[8], NZ[8];
+        lane_mask curved = world_normal8(du, dv, rect.u0 + s * rect.su, rect.v0 + t * rect.sv, nw);
+        float S[8], T[8], D[8], E[8], NX[8], NY[8], NZ[8], CR[8] = {0}, CG[8] = {0}, CB[8] = {0};
         int H[8];
         vstore8(s, 0, S); vstore8(t, 0, T); vstore8(depth, 0, D); vstore8(err, 0, E); vstore8(hit, 0, H);
-        vstore8(nx, 0, NX); vstore8(ny, 0, NY); vstore8(nz, 0, NZ);
+        vstore8(nw[0], 0, NX); vstore8(nw[1], 0, NY); vstore8(nw[2], 0, NZ);
+        uint PX[8];
+#if OWNED_TILES
+        /* Shaded at once, in lanes (shading.h), where the normal vanishes (a collapsed edge) with
+           the patch's limit normal there, as shade does (bezier.h: surface_normal). */
+        if (any(hit & ~curved)) {
+            float3 c[16];
+            world_points(world, c);
+            for (int l = 0; l < 8; ++l)
+                if (H[l] && !(NX[l] != 0.0f || NY[l] != 0.0f || NZ[l] != 0.0f)) {
+                    hit_record h = hit_at(it, rect, S[l], T[l], 0.0f, 0.0f, 0.0f);
+                    float u = clamp(h.u, 0.0f, 1.0f), v = clamp(h.v, 0.0f, 1.0f);
+                    float3 nl = surface_normal(evaluate_jet(c, u, v), u, v, c);
+                    NX[l] = nl.x; NY[l] = nl.y; NZ[l] = nl.z;
+                }
+        }
+        lanes px = convert_float8(box.i0 + col) + 0.5f, py = convert_float8(box.j0 + row) + 0.5f;
+        lanes3 rgb = shade_points(&out->sh, &m, ray_point(&out->sh, px, py, depth),
+                                  (lanes3){vload8(0, NX), vload8(0, NY), vload8(0, NZ)});
+        vstore8(rgb.x, 0, CR); vstore8(rgb.y, 0, CG); vstore8(rgb.z, 0, CB);
+        vstore8(convert_uint8((box.j0 + row) * (int)ws + box.i0 + col), 0, PX);
+#endif
         if (box.folds) {
             /* the nearest hit among the starts goes to lane 0 */
             int best = -1;
@@ -585,6 +629,7 @@ inline void write_leaf(const float X[16], const float Y[16], const float W[16], 
             if (best > 0) {
                 S[0] = S[best]; T[0] = T[best]; D[0] = D[best]; E[0] = E[best];
                 NX[0] = NX[best]; NY[0] = NY[best]; NZ[0] = NZ[best];
+                CR[0] = CR[best]; CG[0] = CG[best]; CB[0] = CB[best];
             }
         }
         for (int l = 0; l < lanes_used; ++l) {
@@ -594,7 +639,8 @@ inline void write_leaf(const float X[16], const float Y[16], const float W[16], 
             }
             *max_err = fmax(*max_err, E[l]);
             ++*written;
-            write_sample(zbuf, out, &n, it, rect, payload, I[l], as_uint(D[l]), S[l], T[l], NX[l], NY[l], NZ[l]);
+            write_sample(zbuf, out, &n, it, rect, payload, I[l], as_uint(D[l]), S[l], T[l], NX[l], NY[l], NZ[l],
+                         PX[l], CR[l], CG[l], CB[l]);
         }
     }
 #else
@@ -603,6 +649,19 @@ inline void write_leaf(const float X[16], const float Y[16], const float W[16], 
     float wc = centre_value(W);
     uint depth_bits = as_uint(fmax(wc, nextafter(near, INFINITY)));
     float xc = centre_value(X) / wc, yc = centre_value(Y) / wc;
+    float3 nrm = (float3)(0.0f), rgb = (float3)(0.0f);
+#if OWNED_TILES
+    {   /* one colour for the leaf: shade's, at the patch's point and normal at the leaf's centre */
+        hit_record h = hit_at(it, rect, 0.5f, 0.5f, 0.0f, 0.0f, 0.0f);
+        float u = clamp(h.u, 0.0f, 1.0f), v = clamp(h.v, 0.0f, 1.0f);
+        float3 c[16];
+        world_points(world, c);
+        patch_jet j = evaluate_jet(c, u, v);
+        nrm = surface_normal(j, u, v, c);
+        lanes3 col = shade_points(&out->sh, &m, (lanes3){j.p.x, j.p.y, j.p.z}, (lanes3){nrm.x, nrm.y, nrm.z});
+        rgb = (float3)(col.x.s0, col.y.s0, col.z.s0);
+    }
+#endif
     for (int k = 0; k < count; ++k) {
         int a = k % box.ni, b = k / box.ni;
         uint i = (uint)(box.i0 + a), j = (uint)(box.j0 + b);
@@ -610,7 +669,7 @@ inline void write_leaf(const float X[16], const float Y[16], const float W[16], 
         *max_err = fmax(*max_err, wc > near ? hypot(xc - sx, yc - sy) : INFINITY);
         ++*written;
         write_sample(zbuf, out, &n, it, rect, payload, ZBUF_INDEX(i, j, tiles_x), depth_bits, 0.5f, 0.5f,
-                     0.0f, 0.0f, 0.0f);
+                     nrm.x, nrm.y, nrm.z, j * ws + i, rgb.x, rgb.y, rgb.z);
     }
 #endif
 #if !OWNED_TILES
@@ -810,7 +869,7 @@ __kernel void bucket_sort(__global ulong* tile_keys, __global const uint* tile_s
 /* Leaf k of the sorted list: its control points again, then write_leaf. */
 inline void write_listed(__global const clip_patch* patches, __global const leaf_record* leaves, uint k,
                          __global const world_patch* world, uint ws, float near, __global ulong* zbuf,
-                         __global leaf_out* out, uint* n, uint* rejected, uint* occluded, float* max_err)
+                         leaf_out out, uint* n, uint* rejected, uint* occluded, float* max_err)
 {
     leaf_record r = leaves[k];
     work_item it = r.item;
@@ -833,8 +892,9 @@ inline void write_listed(__global const clip_patch* patches, __global const leaf
 /* One work-item per screen tile of one colour: tiles (tx, ty) with tx % 2 = cx and ty % 2 = cy. A
    leaf's box (at most MAX_LEAF_SIZE + 1 <= SORT_TILE samples a side) starts in its tile (leaf_key),
    so it reaches only into the tiles right of and below it, and no two work-items of a launch touch
-   the same sample: the keys need no atomics, and each sample the leaf wins gets its hit record at
-   once (no slots, no commit). The host launches the four colours one after the other. */
+   the same sample: the keys need no atomics, and each sample the leaf wins is shaded and written
+   to the outputs at once (no slots, no commit, no hit records, no deferred shading). The host
+   launches the four colours one after the other, after shade.cl: clear_frame. */
 __kernel void write_tiles(
     __global const clip_patch* patches,  /* in: every patch, raster-homogeneous */
     __global const leaf_record* leaves,  /* in: the leaf list */
@@ -842,13 +902,15 @@ __kernel void write_tiles(
     __global const uint* tile_start,     /* in: tile t's leaves are order[tile_start[t] .. tile_end[t]) */
     __global const uint* tile_end,
     uint cx, uint cy,                    /* this launch's colour */
-    __global hit_record* zrec,           /* out: the hit record of each sample a leaf wins */
     __global ulong* zbuf,                /* in/out: the z-buffer, ws * hs keys */
     __global uint* stats,                /* in/out: NSTATS counters */
     uint ws, uint hs,                    /* sample grid */
     float near,
-    __global const world_patch* world)   /* in: every patch, world axes, eye at the origin (normals) */
+    __global const world_patch* world,   /* in: every patch, world axes, eye at the origin (normals) */
+    SHADING_ARGS,
+    OUTPUT_ARGS)                         /* in/out: the frame's pixels (shading.h) */
 {
+    const frame_sink sink = {SHADING_FROM_ARGS(ws, hs), OUTPUTS_FROM_ARGS};
     uint tiles_x = (ws + SORT_TILE - 1u) / SORT_TILE, tiles_y = (hs + SORT_TILE - 1u) / SORT_TILE;
     uint half_x = (tiles_x - cx + 1u) / 2u, i = get_global_id(0);
     uint tx = cx + 2u * (i % half_x), ty = cy + 2u * (i / half_x);
@@ -856,7 +918,7 @@ __kernel void write_tiles(
     uint t = ty * tiles_x + tx, n = 0u, rejected = 0u, occluded = 0u;
     float max_err = 0.0f;
     for (uint k = tile_start[t]; k < tile_end[t]; ++k)
-        write_listed(patches, leaves, order[k], world, ws, near, zbuf, zrec, &n, &rejected, &occluded, &max_err);
+        write_listed(patches, leaves, order[k], world, ws, near, zbuf, &sink, &n, &rejected, &occluded, &max_err);
     __global uint* counters = stats;
     ADD_LEAF_STATS(n, rejected, occluded, max_err);
 }

@@ -38,12 +38,13 @@ def test_bench_json_has_every_field_and_a_missing_peer_is_reported(tmp_path):
                 "frame_buffer_bytes", "chunks", "defines", "generic"):
         assert key in s, key
     assert set(s["total_ms"]) >= {"median", "min", "max", "spread", "iqr", "all"}
-    assert {"bound_split", "shade", "upload", "readback"} <= set(s["stages"])
+    assert {"clear", "bound_split", "write_tiles", "upload", "readback"} <= set(s["stages"])
     for st in s["stages"].values():
         assert st["launches"] >= 1 and st["ms_median"] >= 0 and "pct_of_frame" in st
     assert s["stages"]["upload"]["kind"] == "transfer" and s["stages"]["bound_split"]["kind"] == "kernel"
     assert sum(s["items_per_level"]) >= s["leaves"] > 0
-    assert s["frame_buffer_bytes"] == 24 * 16 * (8 + 32 + 12 + 4 + 4)  # key, record, colour, alpha, depth; no AOVs
+    records = 0 if s["defines"]["OWNED_TILES"] else 32      # hit records only where shading is deferred
+    assert s["frame_buffer_bytes"] == 24 * 16 * (8 + records + 12 + 4 + 4)  # key, colour, alpha, depth; no AOVs
     assert s["generic"]["defines"]["N_DISTANT"] == -1 and s["generic"]["ratio_median"] > 0
     assert "no peer renderer at" in report["peers"]["error"] and report["peers"]["runs"] == []
 

@@ -1,0 +1,239 @@
+/* Phong shading (thesis chapter 5) and the frame's outputs, shared by the two places that shade:
+   shade.cl (deferred: a pixel a work-item reads its winning record; GPUs) and bound_split.cl
+   (write_tiles, CPUs: the samples a leaf wins are shaded at once, 8 in lanes, with no hit records
+   written and read back). The includer defines `lanes` (float, or float8) and `lane_mask` (int, or
+   int8) first: every function here is written so that it means the same for one lane and for 8
+   (comparisons through isgreater and select, no branches on lanes), and gives the same bits.
+
+   Compile-time constants (host/device.py: kernel_defines):
+     N_DISTANT     int   distant lights; lights[] holds (colour * intensity, unit vector to light);
+                         -1: the count is the argument n_distant (the everything-on build)
+     N_POINT       int   point lights, after the distant ones: (colour * intensity, position - eye);
+                         -1: the argument n_point
+     HAS_SPECULAR  0|1   any material with ks > 0 lit by a distant or point light
+     SPECULAR_POWER int  the Phong exponent of every material with ks > 0, an integer: rv^e by
+                         repeated squaring, unrolled (0: exp2(e log2 rv) with each material's e)
+     SPECULAR_CUTOFF float  2^(-100 / SPECULAR_POWER)
+     TWO_SIDED     0|1   turn the normal towards the viewer before lighting
+     AOV_NORMAL    0|1   write the unflipped world normal
+     AOV_UV        0|1   write the piece index and the hit's (u, v) on it (the host maps them to
+                         the patch and its (u, v) in float64: host/render.py) */
+#ifndef PATCHCL_SHADING_H
+#define PATCHCL_SHADING_H
+
+#if N_DISTANT < 0
+#define LIGHTS_DISTANT (sh->n_distant)
+#else
+#define LIGHTS_DISTANT N_DISTANT
+#endif
+#if N_POINT < 0
+#define LIGHTS_POINT (sh->n_point)
+#else
+#define LIGHTS_POINT N_POINT
+#endif
+
+/* What shading reads, the same for every pixel of the frame (kernel arguments SHADING_ARGS). */
+#define SHADING_ARGS                                                                                  \
+    __global const uint* patch_material,     /* in: material index per patch (piece) */              \
+    __global const material* materials,      /* in */                                                 \
+    __global const float* lights,            /* in: distant then point lights, 6 floats each */      \
+    int n_distant, int n_point,              /* light counts, read where N_DISTANT/N_POINT are -1 */ \
+    float4 ambient,                          /* sum of the ambient lights (colour * intensity) */    \
+    float focal,                             /* focal length in pixels */                             \
+    float4 right, float4 up, float4 back     /* camera axes in world space (camera_from_world rows) */
+#define SHADING_FROM_ARGS(width, height)                                                              \
+    {patch_material, materials, lights, n_distant, n_point, ambient, focal, 0.5f * (float)(width),    \
+     0.5f * (float)(height), right, up, back}
+
+typedef struct {
+    __global const uint* patch_material;
+    __global const material* materials;
+    __global const float* lights;
+    int n_distant, n_point;
+    float4 ambient;
+    float focal, half_w, half_h;
+    float4 right, up, back;
+} shading;
+
+/* The outputs, [row][column] arrays (kernel arguments OUTPUT_ARGS; host/shade.py allocates only
+   those asked for). */
+#if AOV_NORMAL
+#define OUTPUT_ARG_NORMAL , __global float* normal  /* out: 3 floats per pixel, 0 where empty */
+#define OUTPUT_NORMAL , normal
+#else
+#define OUTPUT_ARG_NORMAL
+#define OUTPUT_NORMAL
+#endif
+#if AOV_UV
+#define OUTPUT_ARG_UV , __global float* patch_uv  /* out: piece, u, v per pixel; -1, 0, 0 where empty */
+#define OUTPUT_UV , patch_uv
+#else
+#define OUTPUT_ARG_UV
+#define OUTPUT_UV
+#endif
+#define OUTPUT_ARGS                                                                                   \
+    __global float* color,                   /* out: linear colour, 3 floats per pixel */             \
+    __global float* alpha,                   /* out: coverage, 1 or 0 */                              \
+    __global float* depth                    /* out: Z, +inf where empty */                           \
+    OUTPUT_ARG_NORMAL OUTPUT_ARG_UV
+#define OUTPUTS_FROM_ARGS {color, alpha, depth OUTPUT_NORMAL OUTPUT_UV}
+
+typedef struct {
+    __global float* color;
+    __global float* alpha;
+    __global float* depth;
+#if AOV_NORMAL
+    __global float* normal;
+#endif
+#if AOV_UV
+    __global float* patch_uv;
+#endif
+} frame_outputs;
+
+/* Pixel s hit: its colour, depth Z, unflipped unit normal n and the hit's piece and (u, v). */
+inline void write_pixel(const frame_outputs* o, uint s, float3 col, float z, float3 n, uint piece, float u, float v)
+{
+    vstore3(col, s, o->color);
+    o->alpha[s] = 1.0f;
+    o->depth[s] = z;
+#if AOV_NORMAL
+    vstore3(n, s, o->normal);
+#endif
+#if AOV_UV
+    vstore3((float3)((float)piece, u, v), s, o->patch_uv);
+#endif
+}
+
+inline void write_background(const frame_outputs* o, uint s, float3 background)
+{
+    vstore3(background, s, o->color);
+    o->alpha[s] = 0.0f;
+    o->depth[s] = INFINITY;
+#if AOV_NORMAL
+    vstore3((float3)(0.0f), s, o->normal);
+#endif
+#if AOV_UV
+    vstore3((float3)(-1.0f, 0.0f, 0.0f), s, o->patch_uv);
+#endif
+}
+
+/* Pixels s .. s + 7 background: vector stores (write_background one by one took 4x the time). */
+inline void write_background8(const frame_outputs* o, uint s, float3 bg)
+{
+    float8 c0 = (float8)(bg.x, bg.y, bg.z, bg.x, bg.y, bg.z, bg.x, bg.y);
+    vstore8(c0, 0, o->color + 3 * s);
+    vstore8(c0.s23456723, 0, o->color + 3 * s + 8);
+    vstore8(c0.s12345612, 0, o->color + 3 * s + 16);
+    vstore8((float8)(0.0f), 0, o->alpha + s);
+    vstore8((float8)(INFINITY), 0, o->depth + s);
+#if AOV_NORMAL
+    for (int k = 0; k < 3; ++k) vstore8((float8)(0.0f), 0, o->normal + 3 * s + 8 * k);
+#endif
+#if AOV_UV
+    float8 q0 = (float8)(-1.0f, 0.0f, 0.0f, -1.0f, 0.0f, 0.0f, -1.0f, 0.0f);
+    vstore8(q0, 0, o->patch_uv + 3 * s);
+    vstore8(q0.s23456723, 0, o->patch_uv + 3 * s + 8);
+    vstore8(q0.s12345612, 0, o->patch_uv + 3 * s + 16);
+#endif
+}
+
+typedef struct { lanes x, y, z; } lanes3;
+
+inline lanes dot3(lanes3 a, lanes3 b) { return a.x * b.x + a.y * b.y + a.z * b.z; }
+
+/* a / |a|, scaled first so that the square neither overflows nor underflows; 0 for 0. */
+inline lanes3 normalize3(lanes3 a)
+{
+    lanes m = fmax(fmax(fabs(a.x), fabs(a.y)), fmax(fabs(a.z), (lanes)FLT_MIN));
+    lanes k = 1.0f / m;
+    a.x *= k; a.y *= k; a.z *= k;
+    lanes d = dot3(a, a);
+    lanes r = select((lanes)0.0f, rsqrt(d), isgreater(d, (lanes)0.0f));
+    a.x *= r; a.y *= r; a.z *= r;
+    return a;
+}
+
+/* The point at depth z on the ray through pixel position (px, py) (x + 0.5, y + 0.5), in world
+   axes with the eye at the origin: the hit lies on that ray to the Newton tolerance. */
+inline lanes3 ray_point(const shading* sh, lanes px, lanes py, lanes z)
+{
+    lanes a = (px - sh->half_w) / sh->focal, b = (py - sh->half_h) / sh->focal;
+    lanes3 p;
+    p.x = z * (a * sh->right.x - b * sh->up.x - sh->back.x);
+    p.y = z * (a * sh->right.y - b * sh->up.y - sh->back.y);
+    p.z = z * (a * sh->right.z - b * sh->up.z - sh->back.z);
+    return p;
+}
+
+/* rv^e for rv in (0, 1]. With SPECULAR_POWER, by squaring (a few products, relative error below
+   1.2e-7 (log2 e + 1); shade took 0.63x the time with e = 40 on the teapot), 0 where rv^e would be
+   below 2^-100 (rv at most SPECULAR_CUTOFF, so that no product is a denormal); else as
+   exp2(e log2 rv), 6x faster than powr on PoCL, relative error below 1e-7 e. */
+inline lanes specular_power(lanes rv, float e)
+{
+#if SPECULAR_POWER
+    lane_mask keep = isgreater(rv, (lanes)SPECULAR_CUTOFF);
+    lanes x = select((lanes)1.0f, rv, keep), r = 1.0f;
+    for (int k = SPECULAR_POWER;;) {
+        if (k & 1) r *= x;
+        if (!(k >>= 1)) break;
+        x *= x;
+    }
+    return select((lanes)0.0f, r, keep);
+#else
+    return exp2(e * log2(rv));
+#endif
+}
+
+/* One light's diffuse and specular terms, L the unit vector to the light, radiance its colour
+   times intensity (over d^2 for a point light). */
+inline lanes3 phong(lanes3 n, lanes3 V, lanes3 L, lanes3 radiance, const material* m, float3 base,
+                    float3 spec_color)
+{
+    lanes nl = dot3(n, L);
+    lane_mask lit = isgreater(nl, (lanes)0.0f);
+    lanes kd = m->kd * nl;
+    lanes3 c = {kd * base.x, kd * base.y, kd * base.z};
+#if HAS_SPECULAR
+    lanes3 R = {2.0f * nl * n.x - L.x, 2.0f * nl * n.y - L.y, 2.0f * nl * n.z - L.z};
+    lanes rv = dot3(R, V);
+    lane_mask shiny = lit & isgreater(rv, (lanes)0.0f);
+    lanes ks = select((lanes)0.0f, m->ks * specular_power(select((lanes)1.0f, rv, shiny), m->exponent), shiny);
+    c.x += ks * spec_color.x; c.y += ks * spec_color.y; c.z += ks * spec_color.z;
+#endif
+    c.x = select((lanes)0.0f, c.x * radiance.x, lit);
+    c.y = select((lanes)0.0f, c.y * radiance.y, lit);
+    c.z = select((lanes)0.0f, c.z * radiance.z, lit);
+    return c;
+}
+
+/* The colour of surface points P (eye at the origin) with unit normal n (unflipped) of material m:
+   ka color ambient + sum over lights of kd color (N.L) + ks specular_color (R.V)^exponent. */
+inline lanes3 shade_points(const shading* sh, const material* m, lanes3 P, lanes3 n)
+{
+    lanes3 V = normalize3((lanes3){-P.x, -P.y, -P.z});
+#if TWO_SIDED
+    lane_mask back = isless(dot3(n, V), (lanes)0.0f);
+    n.x = select(n.x, -n.x, back); n.y = select(n.y, -n.y, back); n.z = select(n.z, -n.z, back);
+#endif
+    float3 base = vload3(0, m->color), spec_color = vload3(0, m->specular_color);
+    float3 a = (m->ka * base) * sh->ambient.xyz;
+    lanes3 col = {a.x, a.y, a.z};
+    for (int k = 0; k < LIGHTS_DISTANT; ++k) {
+        float3 radiance = vload3(2 * k, sh->lights), L = vload3(2 * k + 1, sh->lights);
+        lanes3 c = phong(n, V, (lanes3){L.x, L.y, L.z}, (lanes3){radiance.x, radiance.y, radiance.z}, m, base,
+                         spec_color);
+        col.x += c.x; col.y += c.y; col.z += c.z;
+    }
+    for (int k = LIGHTS_DISTANT; k < LIGHTS_DISTANT + LIGHTS_POINT; ++k) {
+        float3 radiance = vload3(2 * k, sh->lights), q = vload3(2 * k + 1, sh->lights);
+        lanes3 d = {q.x - P.x, q.y - P.y, q.z - P.z};
+        lanes d2 = dot3(d, d), r = rsqrt(d2);
+        lanes3 c = phong(n, V, (lanes3){d.x * r, d.y * r, d.z * r},
+                         (lanes3){radiance.x / d2, radiance.y / d2, radiance.z / d2}, m, base, spec_color);
+        col.x += c.x; col.y += c.y; col.z += c.z;
+    }
+    return col;
+}
+
+#endif
