@@ -452,8 +452,18 @@ def _run_peer(python, script, bpt, level, w, h, reps, warmup, prefix, timeout=30
         return None, f"unreadable peer output: {p.stdout.strip()[-200:]!r}"
 
 
+def _ours_block(scene, row, base, w, h, runs):
+    """Totals (ms) of `runs` renders of one size on one bench row's device."""
+    import patchcl
+    opts = dataclasses.replace(base, width=w, height=h, device=row["spec"])
+    return [patchcl.render(scene, opts).stats.total_ms for _ in range(runs)]
+
+
 def bench_peers(scene, args, base, rows, results):
-    """The peer at every size and level, compared with each device's last render of that size."""
+    """The peer at every size and level, compared with each device's last render of that size. Our
+    renders are timed again in blocks of args.runs right before the first level and after each one;
+    a level's ratio takes the median of the blocks on either side of it, so that both renderers
+    are measured in the same minutes (the machines are shared: their speed drifts)."""
     import numpy as np
     out = {"python": args.peer_python or os.environ.get("PATCHCL_PEER_PYTHON") or sys.executable,
            "runs": []}
@@ -468,6 +478,8 @@ def bench_peers(scene, args, base, rows, results):
         bpt = Path(tmp, "scene.bpt")
         write_bpt(bpt, scene.patches)            # the scene's own world-space patches
         for (w, h) in args.sizes:
+            block = {row["spec"]: _ours_block(scene, row, base, w, h, args.runs) for row in rows
+                     if (row["spec"], (w, h)) in results}
             for level in args.peer_levels:
                 _say(args, f"peer: {w}x{h}, tessellation level {level}")
                 prefix = Path(tmp, f"gl{level}_{w}x{h}")
@@ -490,8 +502,9 @@ def bench_peers(scene, args, base, rows, results):
                     r = results.get((row["spec"], (w, h)))
                     if r is None:
                         continue
-                    ours_ms = next(s["total_ms"]["median"] for s in row["sizes"]
-                                   if (s["width"], s["height"]) == (w, h))
+                    before = block[row["spec"]]
+                    block[row["spec"]] = _ours_block(scene, row, base, w, h, args.runs)
+                    ours_ms = _median(before + block[row["spec"]])
                     peer_total = res["frame_ms_median"] + res["readback_ms_median"]
                     entry["ours"].append({"device": row["device"], "spec": row["spec"], "ours_ms_median": ours_ms,
                                           "ratio_frame": ours_ms / res["frame_ms_median"],
@@ -640,8 +653,9 @@ def markdown(report):
             L.append("scene check against the peer's camera, light and material: "
                      + ("match" if not peers["scene_mismatches"] else "DIFFERS: " + "; ".join(peers["scene_mismatches"])))
         if peers["runs"]:
-            L += ["", "ours = our median total (upload to readback); peer frame = clear + draw + glFinish "
-                      "(median), readback timed apart. Coverage and depth are against our render on that device.", "",
+            L += ["", "ours = our median total (upload to readback) over the blocks of runs timed right before "
+                      "and right after that peer level; peer frame = clear + draw + glFinish (median), readback "
+                      "timed apart. Coverage and depth are against our render on that device.", "",
                   "| size | level | peer frame ms | peer readback ms | device | ours ms | ours/peer frame | "
                   "ours/peer frame+readback | ours-only px | peer-only px | depth rel mean | depth rel p99 | "
                   "colour >8/255 |", "|---" * 13 + "|"]

@@ -21,7 +21,7 @@ ZBUF_EMPTY = np.uint64(0xFFFFFFFFFFFFFFFF)
 STAT_NAMES = ("leaves", "empty", "offscreen", "behind_eye", "splits", "eye_splits",
               "eye_discards", "depth_limit", "precision_limit", "overflow")
 # Then the counters after them in the statistics buffer (STAT_* in records.h).
-EXTRA_STATS = ("samples_written", "samples_rejected", "samples_occluded", "max_error_bits")
+EXTRA_STATS = ("samples_written", "samples_rejected", "samples_occluded", "samples_covered", "max_error_bits")
 
 # What layout_check (kernels/layout.cl) reports, computed from the dtypes above.
 def expected_layout():

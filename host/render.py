@@ -205,15 +205,13 @@ def render(scene, options=None):
     for stage, ev in events + sub.events + read_events:
         stage_ms[stage] = stage_ms.get(stage, 0.0) + 1e-6 * (ev.profile.end - ev.profile.start)
         launches[stage] = launches.get(stage, 0) + 1
-    # alpha is 0 or 1: counted as integers, 0.13x the time of counting the floats (1.5 ms at 1024x1024)
-    covered = int(np.count_nonzero(images["alpha"].view(np.uint32)))
     stats = RenderStats(
         device=devmod.describe(dev), width=width, height=height, patches=len(scene.patches),
         pieces=len(clip_np), pieces_culled=pieces.culled,
         zbuffer="atomic64" if atomic64 else "two-pass", defines=defines, stage_ms=stage_ms,
         launches=launches, build_ms=build_ms, total_ms=total_ms, items_per_level=sub.items_per_level,
         counts=sub.counts, root_level=sub.root_level, chunks=sub.chunks, peak_worklist_bytes=sub.peak_bytes,
-        budget_bytes=sub.bytes_budget, covered_pixels=covered,
+        budget_bytes=sub.bytes_budget, covered_pixels=sub.covered,
         samples_written=sub.samples_written, samples_rejected=sub.samples_rejected,
         samples_occluded=sub.samples_occluded, leaf_sorts=sub.leaf_sorts,
         error_bound_px=devmod.error_bound(options), max_error_px=sub.max_error_samples)

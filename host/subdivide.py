@@ -59,6 +59,7 @@ class SubdivisionStats:
     samples_written: int = 0                              # leaf samples written into the z-buffer
     samples_rejected: int = 0                             # refine: samples a leaf's surface misses
     samples_occluded: int = 0                             # refine: samples skipped behind nearer keys
+    covered: int = 0                                      # samples covered (each counted at its first write)
     leaf_sorts: int = 0                                   # times the leaf list was sorted and written
     max_error_samples: float = 0.0                        # largest sample-to-surface-point distance
     chunks: int = 0
@@ -366,5 +367,6 @@ def collect_counts(stats):
     stats.samples_written = int(extra["samples_written"])
     stats.samples_rejected = int(extra["samples_rejected"])
     stats.samples_occluded = int(extra["samples_occluded"])
+    stats.covered = int(extra["samples_covered"])
     stats.max_error_samples = float(extra["max_error_bits"].view(np.float32))
     return stats

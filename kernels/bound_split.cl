@@ -432,6 +432,13 @@ inline lane_mask world_normal8(const float du[3][12], const float dv[3][12], lan
     return ok;
 }
 
+/* What the leaves of a work-item did, into the statistics at its end (ADD_LEAF_STATS). */
+typedef struct {
+    uint written, rejected, occluded;
+    uint covered;    /* samples that were empty before: the covered pixels, each counted once */
+    float max_err;
+} leaf_counts;
+
 /* Where write_leaf writes beside the keys: with OWNED_TILES the outputs of the samples it wins,
    shaded at once (no other work-item writes them meanwhile: no hit records, no deferred shading
    pass); else its slots, for commit. */
@@ -447,18 +454,23 @@ typedef __global leaf_slot* leaf_out;
 
 /* One sample's key (depth bits, payload) and, if it goes in, its pixel's outputs (OWNED_TILES:
    colour col, the normal and the hit's (u, v)) or its slot; n counts the slots. */
-inline void write_sample(__global ulong* zbuf, leaf_out out, uint* n, work_item it, item_rect rect,
+inline void write_sample(__global ulong* zbuf, leaf_out out, uint* n, leaf_counts* c, work_item it, item_rect rect,
                          uint payload, uint sample, uint depth_bits, float s, float t, float nx, float ny, float nz,
                          uint pixel, float cr, float cg, float cb)
 {
+    ++c->written;
 #if OWNED_TILES
-    if (zbuffer_write_owned(zbuf, sample, depth_bits, payload)) {
+    ulong old = zbuffer_write_owned(zbuf, sample, depth_bits, payload);
+    c->covered += old == ZBUF_EMPTY;
+    if (zkey(depth_bits, payload) < old) {
         hit_record h = hit_at(it, rect, s, t, nx, ny, nz);
         write_pixel(&out->o, pixel, (float3)(cr, cg, cb), as_float(depth_bits), (float3)(nx, ny, nz), it.patch,
                     clamp(h.u, 0.0f, 1.0f), clamp(h.v, 0.0f, 1.0f));
     }
 #else
-    if (zbuffer_write(zbuf, sample, depth_bits, payload))
+    int r = zbuffer_write(zbuf, sample, depth_bits, payload);
+    c->covered += (r & ZBUF_WAS_EMPTY) != 0;
+    if (r & ZBUF_MAY_WIN)
         out[(*n)++] = (leaf_slot){sample, depth_bits, s, t, {nx, ny, nz}, 0u};
 #endif
 }
@@ -475,7 +487,7 @@ inline void world_points(__global const world_patch* p, float3 c[16])
    out (leaf_out); counts the samples written, rejected and (REFINE) occluded. */
 inline void write_leaf(const float X[16], const float Y[16], const float W[16], sample_box box,
                        work_item it, __global const world_patch* world, uint ws, float near, __global ulong* zbuf,
-                       leaf_out out, uint* written, uint* rejected, uint* occluded, float* max_err)
+                       leaf_out out, leaf_counts* c)
 {
 #if OWNED_TILES
     const material m = out->sh.materials[out->sh.patch_material[it.patch]];
@@ -565,8 +577,8 @@ inline void write_leaf(const float X[16], const float Y[16], const float W[16], 
         outside += !in;
         behind += in & !open;
     }
-    *rejected += outside;
-    *occluded += behind;
+    c->rejected += outside;
+    c->occluded += behind;
     /* A folding leaf: each of its (at most 4) samples gets 8 starts spread over the rectangle and
        keeps the nearest root found; otherwise the samples go in groups of 8. */
     int groups = box.folds ? nc : (nc + 7) / 8;
@@ -634,12 +646,11 @@ inline void write_leaf(const float X[16], const float Y[16], const float W[16], 
         }
         for (int l = 0; l < lanes_used; ++l) {
             if (!H[l]) {
-                ++*rejected;
+                ++c->rejected;
                 continue;
             }
-            *max_err = fmax(*max_err, E[l]);
-            ++*written;
-            write_sample(zbuf, out, &n, it, rect, payload, I[l], as_uint(D[l]), S[l], T[l], NX[l], NY[l], NZ[l],
+            c->max_err = fmax(c->max_err, E[l]);
+            write_sample(zbuf, out, &n, c, it, rect, payload, I[l], as_uint(D[l]), S[l], T[l], NX[l], NY[l], NZ[l],
                          PX[l], CR[l], CG[l], CB[l]);
         }
     }
@@ -666,9 +677,8 @@ inline void write_leaf(const float X[16], const float Y[16], const float W[16], 
         int a = k % box.ni, b = k / box.ni;
         uint i = (uint)(box.i0 + a), j = (uint)(box.j0 + b);
         float sx = (float)i + 0.5f, sy = (float)j + 0.5f;
-        *max_err = fmax(*max_err, wc > near ? hypot(xc - sx, yc - sy) : INFINITY);
-        ++*written;
-        write_sample(zbuf, out, &n, it, rect, payload, ZBUF_INDEX(i, j, tiles_x), depth_bits, 0.5f, 0.5f,
+        c->max_err = fmax(c->max_err, wc > near ? hypot(xc - sx, yc - sy) : INFINITY);
+        write_sample(zbuf, out, &n, c, it, rect, payload, ZBUF_INDEX(i, j, tiles_x), depth_bits, 0.5f, 0.5f,
                      nrm.x, nrm.y, nrm.z, j * ws + i, rgb.x, rgb.y, rgb.z);
     }
 #endif
@@ -869,23 +879,24 @@ __kernel void bucket_sort(__global ulong* tile_keys, __global const uint* tile_s
 /* Leaf k of the sorted list: its control points again, then write_leaf. */
 inline void write_listed(__global const clip_patch* patches, __global const leaf_record* leaves, uint k,
                          __global const world_patch* world, uint ws, float near, __global ulong* zbuf,
-                         leaf_out out, uint* n, uint* rejected, uint* occluded, float* max_err)
+                         leaf_out out, leaf_counts* c)
 {
     leaf_record r = leaves[k];
     work_item it = r.item;
     float X[16], Y[16], W[16];
     subpatch(patches + it.patch, it.u0, LEVEL_U(it.levels), it.v0, LEVEL_V(it.levels), X, Y, W);
     sample_box box = {r.i0, r.j0, r.ni, r.nj, r.folds, r.k2};
-    write_leaf(X, Y, W, box, it, world + it.patch, ws, near, zbuf, out, n, rejected, occluded, max_err);
+    write_leaf(X, Y, W, box, it, world + it.patch, ws, near, zbuf, out, c);
 }
 
 /* A work-item's counts into the statistics (`counters`: global or local). */
-#define ADD_LEAF_STATS(n, rejected, occluded, max_err)                                    \
+#define ADD_LEAF_STATS(c)                                                                 \
     do {                                                                                  \
-        if (n) atomic_add(counters + STAT_SAMPLES, n);                                    \
-        if (rejected) atomic_add(counters + STAT_REJECTED, rejected);                     \
-        if (occluded) atomic_add(counters + STAT_OCCLUDED, occluded);                     \
-        if (n) atomic_max(counters + STAT_MAX_ERROR, as_uint(max_err));                   \
+        if (c.written) atomic_add(counters + STAT_SAMPLES, c.written);                    \
+        if (c.rejected) atomic_add(counters + STAT_REJECTED, c.rejected);                 \
+        if (c.occluded) atomic_add(counters + STAT_OCCLUDED, c.occluded);                 \
+        if (c.covered) atomic_add(counters + STAT_COVERED, c.covered);                    \
+        if (c.written) atomic_max(counters + STAT_MAX_ERROR, as_uint(c.max_err));         \
     } while (0)
 
 #if OWNED_TILES
@@ -915,12 +926,12 @@ __kernel void write_tiles(
     uint half_x = (tiles_x - cx + 1u) / 2u, i = get_global_id(0);
     uint tx = cx + 2u * (i % half_x), ty = cy + 2u * (i / half_x);
     if (ty >= tiles_y) return;
-    uint t = ty * tiles_x + tx, n = 0u, rejected = 0u, occluded = 0u;
-    float max_err = 0.0f;
+    uint t = ty * tiles_x + tx;
+    leaf_counts c = {0u, 0u, 0u, 0u, 0.0f};
     for (uint k = tile_start[t]; k < tile_end[t]; ++k)
-        write_listed(patches, leaves, order[k], world, ws, near, zbuf, &sink, &n, &rejected, &occluded, &max_err);
+        write_listed(patches, leaves, order[k], world, ws, near, zbuf, &sink, &c);
     __global uint* counters = stats;
-    ADD_LEAF_STATS(n, rejected, occluded, max_err);
+    ADD_LEAF_STATS(c);
 }
 #else
 __kernel void write_leaves(
@@ -942,12 +953,11 @@ __kernel void write_leaves(
         for (int k = STAT_SAMPLES; k < NSTATS; ++k) lstats[k] = 0u;
     barrier(CLK_LOCAL_MEM_FENCE);
     __local uint* counters = lstats;
-    uint n = 0u, rejected = 0u, occluded = 0u;
-    float max_err = 0.0f;
+    leaf_counts c = {0u, 0u, 0u, 0u, 0.0f};
     if (i < count)
         write_listed(patches, leaves, order[first + i], world, ws, near, zbuf, slots + (size_t)LEAF_SAMPLES * i,
-                     &n, &rejected, &occluded, &max_err);
-    ADD_LEAF_STATS(n, rejected, occluded, max_err);
+                     &c);
+    ADD_LEAF_STATS(c);
     barrier(CLK_LOCAL_MEM_FENCE);
     if (lid == 0) {
         for (int k = STAT_SAMPLES; k < STAT_MAX_ERROR; ++k)

@@ -96,8 +96,9 @@ typedef struct {
                                (outside its net's slabs, or no Newton root on the leaf) */
 #define STAT_OCCLUDED   12  /* REFINE: samples in a leaf's bound skipped because the z-buffer
                                already held a key nearer than any point of the leaf */
-#define STAT_MAX_ERROR  13  /* float bits of the largest screen distance, in samples, between a written
+#define STAT_COVERED    13  /* samples that were empty when a leaf wrote them: the covered samples */
+#define STAT_MAX_ERROR  14  /* float bits of the largest screen distance, in samples, between a written
                                sample and the projection of the surface point recorded for it */
-#define NSTATS          14
+#define NSTATS          15
 
 #endif

@@ -36,29 +36,32 @@ inline ulong zkey(uint depth_bits, uint payload)
 }
 
 /* Writes the key where it is less than the sample's (a plain compare and store: the caller owns the
-   sample, OWNED_TILES); returns whether it did. */
-inline int zbuffer_write_owned(__global ulong* zbuf, uint s, uint depth_bits, uint payload)
+   sample, OWNED_TILES); returns the sample's key before. */
+inline ulong zbuffer_write_owned(__global ulong* zbuf, uint s, uint depth_bits, uint payload)
 {
-    ulong key = zkey(depth_bits, payload);
-    if (!(key < zbuf[s]))
-        return 0;
-    zbuf[s] = key;
-    return 1;
+    ulong key = zkey(depth_bits, payload), old = zbuf[s];
+    if (key < old)
+        zbuf[s] = key;
+    return old;
 }
 
-/* Returns 0 where the sample already held a nearer key: the writer cannot be its winner (keys only
-   decrease), so it keeps no slot for commit. */
+#define ZBUF_MAY_WIN   1  /* zbuffer_write: the sample held no nearer key */
+#define ZBUF_WAS_EMPTY 2  /* zbuffer_write: the sample was empty (the first write of a covered pixel) */
+
+/* Returns ZBUF_MAY_WIN unless the sample already held a nearer key (then the writer cannot be its
+   winner, keys only decrease, so it keeps no slot for commit), and ZBUF_WAS_EMPTY. */
 inline int zbuffer_write(__global ulong* zbuf, uint s, uint depth_bits, uint payload)
 {
 #if ZBUF_ATOMIC64
-    ulong key = zkey(depth_bits, payload);
-    return atom_min(zbuf + s, key) >= key;
+    ulong key = zkey(depth_bits, payload), old = atom_min(zbuf + s, key);
+    return (old >= key ? ZBUF_MAY_WIN : 0) | (old == ZBUF_EMPTY ? ZBUF_WAS_EMPTY : 0);
 #else
     __global uint* words = (__global uint*)zbuf;
     uint old = atomic_min(words + 2 * s + 1, depth_bits);
     if (old > depth_bits)
         atomic_xchg(words + 2 * s, 0xffffffffu);
-    return old >= depth_bits;  /* an equal depth: payload_min decides */
+    /* an equal depth: payload_min decides; no depth has the empty word's bits (a NaN) */
+    return (old >= depth_bits ? ZBUF_MAY_WIN : 0) | (old == 0xffffffffu ? ZBUF_WAS_EMPTY : 0);
 #endif
 }
 

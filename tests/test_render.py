@@ -272,6 +272,17 @@ def test_owned_tiles_give_the_identical_image(teapot, monkeypatch):
             assert a.tobytes() == b.tobytes(), tile
 
 
+def test_covered_pixels_are_counted_on_the_device(teapot, monkeypatch):
+    """RenderStats.covered_pixels (each sample counted where a leaf first writes it: write_tiles'
+    plain keys, write_leaves' atom_min and the two-pass z-buffer's 32-bit atomic_min) against the
+    alpha plane."""
+    plain = patchcl.device.kernel_defines
+    for owned, zbuffer in ((True, "atomic64"), (False, "atomic64"), (False, "two-pass"), (True, "two-pass")):
+        monkeypatch.setattr(patchcl.device, "kernel_defines", lambda *a, o=owned, **k: {**plain(*a, **k), "OWNED_TILES": o})
+        r = _render(teapot, width=150, height=110, zbuffer=zbuffer)
+        assert r.stats.covered_pixels == np.count_nonzero(r.alpha) > 2000, (owned, zbuffer)
+
+
 def test_compaction_moves_segments_over_the_holes():
     """subdivide.compaction: the copies close every hole, keep each segment's items in order, and
     none overlaps its destination (clEnqueueCopyBuffer's rule), on random layouts."""
