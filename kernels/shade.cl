@@ -74,7 +74,12 @@ __kernel void clear_frame(
     const frame_outputs o = OUTPUTS_FROM_ARGS;
     uint tiles_x = (width + SORT_TILE - 1u) / SORT_TILE;
 #if SORT_TILE % 8 == 0
-    vstore8((ulong8)(ZBUF_EMPTY), 0, zbuf + ZBUF_INDEX(x0, y, tiles_x));  /* the padding is never read */
+    __global ulong* keys = zbuf + ZBUF_INDEX(x0, y, tiles_x);  /* 64-byte aligned; the padding is never read */
+#if defined(__clang__) && defined(__x86_64__)
+    __builtin_nontemporal_store((ulong8)(ZBUF_EMPTY), (__global ulong8*)keys);
+#else
+    vstore8((ulong8)(ZBUF_EMPTY), 0, keys);
+#endif
 #else
     for (uint i = x0; i < min(x0 + 8u, width); ++i) zbuf[ZBUF_INDEX(i, y, tiles_x)] = ZBUF_EMPTY;
 #endif

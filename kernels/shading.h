@@ -117,23 +117,36 @@ inline void write_background(const frame_outputs* o, uint s, float3 background)
 #endif
 }
 
+/* 8 floats at p, p 32-byte aligned when `aligned`: a non-temporal store on x86 CPUs (no read for
+   ownership of the line, and no cache pollution), else vstore8. */
+#if defined(__clang__) && defined(__x86_64__)
+#define STORE8(v, p, aligned)                                                                          \
+    do {                                                                                               \
+        if (aligned) __builtin_nontemporal_store((v), (__global float8*)(p));                          \
+        else vstore8((v), 0, (p));                                                                     \
+    } while (0)
+#else
+#define STORE8(v, p, aligned) vstore8((v), 0, (p))
+#endif
+
 /* Pixels s .. s + 7 background: vector stores (write_background one by one took 4x the time). */
 inline void write_background8(const frame_outputs* o, uint s, float3 bg)
 {
+    int al = (s & 7u) == 0u;  /* the planes start on pages */
     float8 c0 = (float8)(bg.x, bg.y, bg.z, bg.x, bg.y, bg.z, bg.x, bg.y);
-    vstore8(c0, 0, o->color + 3 * s);
-    vstore8(c0.s23456723, 0, o->color + 3 * s + 8);
-    vstore8(c0.s12345612, 0, o->color + 3 * s + 16);
-    vstore8((float8)(0.0f), 0, o->alpha + s);
-    vstore8((float8)(INFINITY), 0, o->depth + s);
+    STORE8(c0, o->color + 3 * s, al);
+    STORE8(c0.s23456723, o->color + 3 * s + 8, al);
+    STORE8(c0.s12345612, o->color + 3 * s + 16, al);
+    STORE8((float8)(0.0f), o->alpha + s, al);
+    STORE8((float8)(INFINITY), o->depth + s, al);
 #if AOV_NORMAL
-    for (int k = 0; k < 3; ++k) vstore8((float8)(0.0f), 0, o->normal + 3 * s + 8 * k);
+    for (int k = 0; k < 3; ++k) STORE8((float8)(0.0f), o->normal + 3 * s + 8 * k, al);
 #endif
 #if AOV_UV
     float8 q0 = (float8)(-1.0f, 0.0f, 0.0f, -1.0f, 0.0f, 0.0f, -1.0f, 0.0f);
-    vstore8(q0, 0, o->patch_uv + 3 * s);
-    vstore8(q0.s23456723, 0, o->patch_uv + 3 * s + 8);
-    vstore8(q0.s12345612, 0, o->patch_uv + 3 * s + 16);
+    STORE8(q0, o->patch_uv + 3 * s, al);
+    STORE8(q0.s23456723, o->patch_uv + 3 * s + 8, al);
+    STORE8(q0.s12345612, o->patch_uv + 3 * s + 16, al);
 #endif
 }
 
