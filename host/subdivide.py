@@ -58,7 +58,7 @@ class SubdivisionStats:
     counts: dict = field(default_factory=dict)            # STAT_NAMES -> count
     samples_written: int = 0                              # leaf samples written into the z-buffer
     samples_rejected: int = 0                             # refine: samples a leaf's surface misses
-    samples_occluded: int = 0                             # refine: samples skipped behind nearer keys
+    samples_occluded: int = 0                             # samples skipped behind nearer keys
     covered: int = 0                                      # samples covered (each counted at its first write)
     leaf_sorts: int = 0                                   # times the leaf list was sorted and written
     max_error_samples: float = 0.0                        # largest sample-to-surface-point distance
@@ -235,7 +235,7 @@ def subdivide(queue, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf_g,
         bucket_scatter.set_args(keys_g, u32(0), tile_start_g, rank_g, tile_keys_g)
         bucket_sort.set_args(tile_keys_g, tile_start_g, tile_end_g, u32(n_tiles), order_g)
         if owned:
-            write_tiles.set_args(clip_g, leaves_g, order_g, tile_start_g, tile_end_g, u32(0), u32(0), zbuf_g,
+            write_tiles.set_args(clip_g, leaves_g, tile_keys_g, tile_start_g, tile_end_g, u32(0), u32(0), zbuf_g,
                                  stats_g, u32(ws), u32(hs), np.float32(near), world_g, *frame_args)
             return
         write_leaves.set_args(clip_g, leaves_g, order_g, u32(0), u32(0), None, zbuf_g, stats_g, u32(ws),

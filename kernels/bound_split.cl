@@ -452,6 +452,16 @@ typedef const frame_sink* leaf_out;
 typedef __global leaf_slot* leaf_out;
 #endif
 
+/* No point of a leaf lies nearer than its control points' least depth, less rounding and the
+   EDGE_TOL overhang (the W net's slope is at most 3 (wmax - wmin)); 0 where the leaf reaches behind
+   the eye. Written samples have at least this depth, with refinement or without (the centre's). */
+inline float leaf_nearest(const float W[16])
+{
+    float wlo = W[0], whi = W[0];
+    for (int k = 1; k < 16; ++k) { wlo = fmin(wlo, W[k]); whi = fmax(whi, W[k]); }
+    return fmax(wlo - 1e-4f * (whi - wlo) - 1e-6f * fabs(wlo), 0.0f);
+}
+
 /* One sample's key (depth bits, payload) and, if it goes in, its pixel's outputs (OWNED_TILES:
    colour col, the normal and the hit's (u, v)) or its slot; n counts the slots. */
 inline void write_sample(__global ulong* zbuf, leaf_out out, uint* n, leaf_counts* c, work_item it, item_rect rect,
@@ -510,12 +520,11 @@ inline void write_leaf(const float X[16], const float Y[16], const float W[16], 
         Ys[k] = k2 * Y[k] - y0 * Ws[k];
     }
     float3 Xc = centre_partials(Xs), Yc = centre_partials(Ys), Wc = centre_partials(Ws);
-    /* No point of the leaf lies nearer than its control points' least depth, less rounding and the
-       EDGE_TOL overhang (the W net's slope is at most 3 (wmax - wmin)): a sample whose depth is below
-       `nearest` (float bits) already holds a nearer surface, and the leaf cannot win it. */
-    float wlo = W[0], whi = W[0];
-    for (int k = 1; k < 16; ++k) { wlo = fmin(wlo, W[k]); whi = fmax(whi, W[k]); }
-    uint nearest = as_uint(fmax(wlo - 1e-4f * (whi - wlo) - 1e-6f * fabs(wlo), 0.0f));
+    /* A sample whose depth is below `nearest` (float bits) already holds a nearer surface, and the
+       leaf cannot win it (leaf_nearest). */
+    float wlo = W[0];
+    for (int k = 1; k < 16; ++k) wlo = fmin(wlo, W[k]);
+    uint nearest = as_uint(leaf_nearest(W));
     /* The world patch's difference nets, for the normals. */
     float du[3][12], dv[3][12];
     for (int i = 0; i < 4; ++i)
@@ -703,17 +712,14 @@ inline void children(work_item it, int cls, int along_u, work_item* a, work_item
 }
 
 /* The leaf list's sort key: the SORT_TILE x SORT_TILE tile of the screen holding the leaf's first
-   sample (row-major) in the high word, the float bits of the least depth of its control points in
-   the low word. Front to back within a tile, so hidden leaves still find their samples covered
+   sample (row-major) in the high word, the float bits of its leaf_nearest in the low word. Front to back within a tile, so hidden leaves still find their samples covered
    (early z), and tile by tile, so that consecutive leaves touch the same z-buffer lines: against
    one front-to-back order over the frame, write_leaves took 0.71x and commit 0.69x at 1024x1024
    (the frame 0.84x; tiles of 16 or 64 gained less: 0.94x, 0.95x). */
 inline ulong leaf_key(const float W[16], sample_box box, uint ws)
 {
-    float w = W[0];
-    for (int k = 1; k < 16; ++k) w = fmin(w, W[k]);
     uint tile = (uint)box.j0 / SORT_TILE * ((ws + SORT_TILE - 1u) / SORT_TILE) + (uint)box.i0 / SORT_TILE;
-    return ((ulong)tile << 32) | as_uint(fmax(w, 0.0f));
+    return ((ulong)tile << 32) | as_uint(leaf_nearest(W));
 }
 
 /* Splits an item into a work-item's private list of pool children (children appended at *nc), or
@@ -876,12 +882,11 @@ __kernel void bucket_sort(__global ulong* tile_keys, __global const uint* tile_s
     for (uint i = 0; i < n; ++i) order[lo + i] = (uint)a[i];
 }
 
-/* Leaf k of the sorted list: its control points again, then write_leaf. */
-inline void write_listed(__global const clip_patch* patches, __global const leaf_record* leaves, uint k,
+/* A listed leaf: its control points again, then write_leaf. */
+inline void write_listed(__global const clip_patch* patches, leaf_record r,
                          __global const world_patch* world, uint ws, float near, __global ulong* zbuf,
                          leaf_out out, leaf_counts* c)
 {
-    leaf_record r = leaves[k];
     work_item it = r.item;
     float X[16], Y[16], W[16];
     subpatch(patches + it.patch, it.u0, LEVEL_U(it.levels), it.v0, LEVEL_V(it.levels), X, Y, W);
@@ -909,8 +914,9 @@ inline void write_listed(__global const clip_patch* patches, __global const leaf
 __kernel void write_tiles(
     __global const clip_patch* patches,  /* in: every patch, raster-homogeneous */
     __global const leaf_record* leaves,  /* in: the leaf list */
-    __global const uint* order,          /* in: the leaves by tile, nearest first in each (bucket_sort) */
-    __global const uint* tile_start,     /* in: tile t's leaves are order[tile_start[t] .. tile_end[t]) */
+    __global const ulong* tile_keys,     /* in: the leaves by tile, nearest first in each (bucket_sort):
+                                            leaf_nearest's bits << 32 | leaf index */
+    __global const uint* tile_start,     /* in: tile t's are tile_keys[tile_start[t] .. tile_end[t]) */
     __global const uint* tile_end,
     uint cx, uint cy,                    /* this launch's colour */
     __global ulong* zbuf,                /* in/out: the z-buffer, ws * hs keys */
@@ -928,8 +934,22 @@ __kernel void write_tiles(
     if (ty >= tiles_y) return;
     uint t = ty * tiles_x + tx;
     leaf_counts c = {0u, 0u, 0u, 0u, 0.0f};
-    for (uint k = tile_start[t]; k < tile_end[t]; ++k)
-        write_listed(patches, leaves, order[k], world, ws, near, zbuf, &sink, &c);
+    for (uint k = tile_start[t]; k < tile_end[t]; ++k) {
+        /* A leaf none of whose box samples lacks a key nearer than any point of the leaf (behind
+           the leaves before it, front to back) is skipped before its control points are derived:
+           at 1024x1024 a third of the leaves, and the leaf writes took 0.93x the time. */
+        ulong key = tile_keys[k];
+        uint nearest = (uint)(key >> 32);
+        leaf_record r = leaves[(uint)key];
+        int open = 0;
+        for (int j = r.j0; j < r.j0 + r.nj; ++j)
+            for (int i = r.i0; i < r.i0 + r.ni; ++i)
+                open |= zbuffer_depth_bits(zbuf, ZBUF_INDEX((uint)i, (uint)j, tiles_x)) >= nearest;
+        if (open)
+            write_listed(patches, r, world, ws, near, zbuf, &sink, &c);
+        else
+            c.occluded += (uint)(r.ni * r.nj);
+    }
     __global uint* counters = stats;
     ADD_LEAF_STATS(c);
 }
@@ -955,7 +975,7 @@ __kernel void write_leaves(
     __local uint* counters = lstats;
     leaf_counts c = {0u, 0u, 0u, 0u, 0.0f};
     if (i < count)
-        write_listed(patches, leaves, order[first + i], world, ws, near, zbuf, slots + (size_t)LEAF_SAMPLES * i,
+        write_listed(patches, leaves[order[first + i]], world, ws, near, zbuf, slots + (size_t)LEAF_SAMPLES * i,
                      &c);
     ADD_LEAF_STATS(c);
     barrier(CLK_LOCAL_MEM_FENCE);
