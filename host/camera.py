@@ -28,21 +28,27 @@ class View:
         return self.raster_from_camera @ self.camera_from_world
 
 
+# 3-vectors as Python floats: a dozen numpy calls on 3 elements took about 1 ms of each frame
+# right after a render (cold caches), these 0.02 ms.
 def _unit(v):
-    v = v / np.abs(v).max()  # scaled first, so that tiny or huge vectors normalise too
-    return v / np.linalg.norm(v)
+    m = max(abs(c) for c in v)
+    v = [c / m for c in v]  # scaled first, so that tiny or huge vectors normalise too
+    n = math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
+    return [c / n for c in v]
+
+
+def _cross(a, b):
+    return [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
 
 
 def camera_from_world(eye, look_at, up):
     """Rigid map with the camera at the origin looking down -Z, `up` projected to +Y."""
-    eye = np.asarray(eye, dtype=np.float64)
-    forward = _unit(np.asarray(look_at, dtype=np.float64) - eye)
-    right = _unit(np.cross(forward, _unit(np.asarray(up, dtype=np.float64))))
-    true_up = np.cross(right, forward)
-    m = np.eye(4)
-    m[0, :3], m[1, :3], m[2, :3] = right, true_up, -forward
-    m[:3, 3] = -m[:3, :3] @ eye
-    return m
+    eye = [float(c) for c in eye]
+    forward = _unit([float(a) - e for a, e in zip(look_at, eye)])
+    right = _unit(_cross(forward, _unit([float(c) for c in up])))
+    true_up = _cross(right, forward)
+    rows = (right, true_up, [-c for c in forward])
+    return np.array([[*r, -(r[0] * eye[0] + r[1] * eye[1] + r[2] * eye[2])] for r in rows] + [[0.0, 0.0, 0.0, 1.0]])
 
 
 def raster_from_camera(width, height, fov_y_deg):

@@ -57,6 +57,7 @@ class Pieces:
     rect: np.ndarray     # (N, 4) float64 (u0, v0, du, dv): the piece is [u0, u0+du] x [v0, v0+dv]
     culled: int          # pieces dropped on the host (off screen or behind the eye)
     levels: int          # most host halvings of any patch
+    xyw: np.ndarray = None  # (N, 16, 3) their raster-homogeneous control points (clip_xyw), if kept
 
     @property
     def identity(self):
@@ -80,7 +81,8 @@ def make_pieces(patches, view, samples_per_axis=1):
     those wholly off screen or behind the near plane. Returns Pieces."""
     ctrl = np.asarray(patches, dtype=np.float64).reshape(-1, 4, 4, 3)
     patch = np.arange(len(ctrl), dtype=np.int64)
-    rect = np.tile([0.0, 0.0, 1.0, 1.0], (len(ctrl), 1))
+    rect = np.zeros((len(ctrl), 4))
+    rect[:, 2:] = 1.0
     ws, hs = view.width * samples_per_axis, view.height * samples_per_axis
     limit = max(PIECE_RATIO, 2.0 * max(ws, hs))
     near = view.near
@@ -101,6 +103,8 @@ def make_pieces(patches, view, samples_per_axis=1):
         with np.errstate(divide="ignore", invalid="ignore"):
             ratio = np.maximum(np.abs(X).max(1), np.abs(Y).max(1)) / wmin
         split = keep & ~(ratio <= limit)
+        if not level and keep.all() and not split.any():   # the patches as they are (the usual case)
+            return Pieces(ctrl, patch, rect, 0, 0, xyw)
         if level >= MAX_PIECE_LEVELS or sum(len(d[0]) for d in done) + 2 * split.sum() > MAX_PIECES:
             split[:] = False
         done.append((ctrl[keep & ~split], patch[keep & ~split], rect[keep & ~split]))
@@ -129,9 +133,11 @@ def make_pieces(patches, view, samples_per_axis=1):
     return Pieces(ctrl[order], patch[order], rect[order], culled, level)
 
 
-def to_clip(patches, view, samples_per_axis=1):
-    """(P, 4, 4, 3) world control points -> (P,) CLIP_PATCH records."""
-    xyw = clip_xyw(patches, view, samples_per_axis)
+def to_clip(patches, view, samples_per_axis=1, xyw=None):
+    """(P, 4, 4, 3) world control points -> (P,) CLIP_PATCH records (from xyw, their clip_xyw,
+    where given)."""
+    if xyw is None:
+        xyw = clip_xyw(patches, view, samples_per_axis)
     out = np.zeros(len(xyw), dtype=CLIP_PATCH)
     with np.errstate(over="ignore"):
         out["x"], out["y"], out["w"] = xyw[..., 0], xyw[..., 1], xyw[..., 2]

@@ -171,7 +171,7 @@ def render(scene, options=None):
     build_ms = 1e3 * (time.perf_counter() - t_build)
 
     t0 = time.perf_counter()
-    clip_np = to_clip(pieces.ctrl, view)
+    clip_np = to_clip(pieces.ctrl, view, xyw=pieces.xyw)
     world_np = to_world(pieces.ctrl, view)
     mf = cl.mem_flags
     events = []
