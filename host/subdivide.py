@@ -38,7 +38,8 @@ LEAF_CHUNK = 8192  # write_leaves takes at most this many leaves a launch (their
 BUCKET_GROUP = 256  # bucket_count, bucket_scatter, bucket_sort: the grid in multiples of this (the runtime
                     # picks the work-group size)
 SORT_GROUP = 16  # bucket_sort's work-group: a few hundred tiles, of uneven work
-TILE_GROUP = 1  # write_tiles work-items per group: a colour has a few hundred tiles, of uneven work
+TILE_GROUP = 1  # write_tiles work-items per group: a launch has tens to hundreds, of uneven work
+WRITE_TILES_PER_UNIT = 4  # write_tiles work-items a launch should have per compute unit (tile_band)
 LEAF_BYTES = LEAF_RECORD.itemsize + 24  # a listed leaf, its key (8 bytes), its rank in its tile (4), its
                                         # key in its tile's range (8) and its place in the order (4)
 
@@ -104,6 +105,18 @@ def root_items(n_patches, level):
     roots["v0"] = np.tile(np.arange(side, dtype=np.uint32), side * n_patches)
     roots["levels"] = level | (level << 8)
     return roots
+
+
+def tile_band(tiles_x, tiles_y, compute_units):
+    """Tiles a write_tiles work-item takes along its row: whole rows (two launches, even rows then
+    odd) while a launch still has WRITE_TILES_PER_UNIT work-items per compute unit, else bands of
+    the row, in four launches (even bands, odd bands). Consecutive tiles of a row share the keys
+    and output lines their leaves reach across: at 1024x1024 on 2 cores the leaf writes took 0.87x
+    the time in whole rows against a tile a work-item (bands of 4 tiles: 0.94x)."""
+    rows = -(-tiles_y // 2)
+    per_row = -(-WRITE_TILES_PER_UNIT * compute_units // rows)   # work-items a row must give a launch
+    bands = 1 if per_row <= 1 else 2 * per_row
+    return max(1, -(-tiles_x // bands))
 
 
 def chunk_item_bytes(slots_per_item):
@@ -189,6 +202,7 @@ def subdivide(queue, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf_g,
     tiles_x = -(-ws // tile)
     tiles_y = -(-hs // tile)
     n_tiles = tiles_x * tiles_y
+    band = tile_band(tiles_x, tiles_y, ctx.devices[0].max_compute_units)
     tile_count_g = scratch_buffer(ctx, "tile_count", 4 * n_tiles)
     tile_start_g = scratch_buffer(ctx, "tile_start", 4 * n_tiles)
     tile_end_g = scratch_buffer(ctx, "tile_end", 4 * n_tiles)
@@ -235,7 +249,7 @@ def subdivide(queue, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf_g,
         bucket_scatter.set_args(keys_g, u32(0), tile_start_g, rank_g, tile_keys_g)
         bucket_sort.set_args(tile_keys_g, tile_start_g, tile_end_g, u32(n_tiles), order_g)
         if owned:
-            write_tiles.set_args(clip_g, leaves_g, tile_keys_g, tile_start_g, tile_end_g, u32(0), u32(0), zbuf_g,
+            write_tiles.set_args(clip_g, leaves_g, tile_keys_g, tile_start_g, tile_end_g, u32(0), u32(0), u32(band), zbuf_g,
                                  stats_g, u32(ws), u32(hs), np.float32(near), world_g, *frame_args)
             return
         write_leaves.set_args(clip_g, leaves_g, order_g, u32(0), u32(0), None, zbuf_g, stats_g, u32(ws),
@@ -257,12 +271,13 @@ def subdivide(queue, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf_g,
         cl.enqueue_fill_buffer(queue, appended_g, np.uint32(0), 4, 4)
         stats.leaf_sorts += 1
         if owned:
-            # write_tiles over the tiles of each colour (tx % 2, ty % 2), one launch each
+            # write_tiles over the bands of each colour (band % 2, tile row % 2), one launch each
+            bands = -(-tiles_x // band)
             for cy in range(min(2, tiles_y)):
-                for cx in range(min(2, tiles_x)):
+                for cx in range(min(2, bands)):
                     write_tiles.set_arg(5, u32(cx))
                     write_tiles.set_arg(6, u32(cy))
-                    count = (tiles_x - cx + 1) // 2 * ((tiles_y - cy + 1) // 2)
+                    count = (bands - cx + 1) // 2 * ((tiles_y - cy + 1) // 2)
                     stats.events.append(("write_tiles", cl.enqueue_nd_range_kernel(
                         queue, write_tiles, (_round_up(count, TILE_GROUP),), (TILE_GROUP,))))
             return

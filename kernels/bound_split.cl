@@ -905,10 +905,11 @@ inline void write_listed(__global const clip_patch* patches, leaf_record r,
     } while (0)
 
 #if OWNED_TILES
-/* One work-item per screen tile of one colour: tiles (tx, ty) with tx % 2 = cx and ty % 2 = cy. A
-   leaf's box (at most MAX_LEAF_SIZE + 1 <= SORT_TILE samples a side) starts in its tile (leaf_key),
-   so it reaches only into the tiles right of and below it, and no two work-items of a launch touch
-   the same sample: the keys need no atomics, and each sample the leaf wins is shaded and written
+/* One work-item per band of `band` tiles along a tile row, of one colour: bands b with b % 2 = cx
+   in rows ty with ty % 2 = cy (a single band, whole rows: cx = 0 only), its tiles left to right.
+   A leaf's box (at most MAX_LEAF_SIZE + 1 <= SORT_TILE samples a side) starts in its tile
+   (leaf_key), so it reaches only into the tiles right of and below it, and no two work-items of a
+   launch touch the same sample: the keys need no atomics, and each sample the leaf wins is shaded and written
    to the outputs at once (no slots, no commit, no hit records, no deferred shading). The host
    launches the four colours one after the other, after shade.cl: clear_frame. */
 __kernel void write_tiles(
@@ -919,6 +920,7 @@ __kernel void write_tiles(
     __global const uint* tile_start,     /* in: tile t's are tile_keys[tile_start[t] .. tile_end[t]) */
     __global const uint* tile_end,
     uint cx, uint cy,                    /* this launch's colour */
+    uint band,                           /* tiles a work-item takes along its row */
     __global ulong* zbuf,                /* in/out: the z-buffer, ws * hs keys */
     __global uint* stats,                /* in/out: NSTATS counters */
     uint ws, uint hs,                    /* sample grid */
@@ -929,12 +931,12 @@ __kernel void write_tiles(
 {
     const frame_sink sink = {SHADING_FROM_ARGS(ws, hs), OUTPUTS_FROM_ARGS};
     uint tiles_x = (ws + SORT_TILE - 1u) / SORT_TILE, tiles_y = (hs + SORT_TILE - 1u) / SORT_TILE;
-    uint half_x = (tiles_x - cx + 1u) / 2u, i = get_global_id(0);
-    uint tx = cx + 2u * (i % half_x), ty = cy + 2u * (i / half_x);
+    uint bands = (tiles_x + band - 1u) / band, half_b = (bands - cx + 1u) / 2u, i = get_global_id(0);
+    uint b = cx + 2u * (i % half_b), ty = cy + 2u * (i / half_b);
     if (ty >= tiles_y) return;
-    uint t = ty * tiles_x + tx;
     leaf_counts c = {0u, 0u, 0u, 0u, 0.0f};
-    for (uint k = tile_start[t]; k < tile_end[t]; ++k) {
+    for (uint tx = b * band; tx < min((b + 1u) * band, tiles_x); ++tx)
+      for (uint k = tile_start[ty * tiles_x + tx]; k < tile_end[ty * tiles_x + tx]; ++k) {
         /* A leaf none of whose box samples lacks a key nearer than any point of the leaf (behind
            the leaves before it, front to back) is skipped before its control points are derived:
            at 1024x1024 a third of the leaves, and the leaf writes took 0.93x the time. */
@@ -949,7 +951,7 @@ __kernel void write_tiles(
             write_listed(patches, r, world, ws, near, zbuf, &sink, &c);
         else
             c.occluded += (uint)(r.ni * r.nj);
-    }
+      }
     __global uint* counters = stats;
     ADD_LEAF_STATS(c);
 }

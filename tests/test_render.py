@@ -255,22 +255,29 @@ def test_gpu_kernels_give_the_identical_image(teapot, monkeypatch):
 
 
 def test_owned_tiles_give_the_identical_image(teapot, monkeypatch):
-    """write_tiles (one work-item per tile, plain z-buffer writes, four launches of tiles two
-    apart) gives the frame of write_leaves' atomics, also with tiles as small as a leaf's box allows
+    """write_tiles (a work-item per band of tiles along a row, plain z-buffer writes, two launches
+    of whole rows two apart or four of bands two apart) gives the frame of write_leaves' atomics,
+    with bands of 1 and 3 tiles and whole rows, also with tiles as small as a leaf's box allows
     (leaf size 2.5: boxes of 3x3 samples, tiles of 4: 2,500 tiles at 200x200)."""
     plain = patchcl.device.kernel_defines
+    band = patchcl.subdivide.tile_band
     kw = dict(width=200, height=200, aovs=("uv", "normal"), leaf_size=2.5)
     for tile in (32, 4):
+        tiles_x = -(-200 // tile)
         frames = {}
-        for owned in (True, False):
+        for owned, b in ((False, None), (True, 1), (True, 3), (True, tiles_x)):
             monkeypatch.setattr(patchcl.device, "kernel_defines", lambda *a, **k: {
                 **plain(*a, **k), "OWNED_TILES": owned, "SORT_TILE": tile})
-            frames[owned] = _render(teapot, **kw)
-        assert frames[True].stats.launches["write_tiles"] == 4 and "commit" in frames[False].stats.launches
-        for a, b in ((frames[True].color, frames[False].color), (frames[True].z, frames[False].z),
-                     (frames[True].patch, frames[False].patch), (frames[True].uv, frames[False].uv),
-                     (frames[True].normal, frames[False].normal)):
-            assert a.tobytes() == b.tobytes(), tile
+            monkeypatch.setattr(patchcl.subdivide, "tile_band", lambda *a: b or band(*a))
+            frames[b] = r = _render(teapot, **kw)
+            assert ("commit" in r.stats.launches) is not owned
+            if owned:
+                assert r.stats.launches["write_tiles"] == (2 if b == tiles_x else 4)
+        for b in (1, 3, tiles_x):
+            for x, y in ((frames[b].color, frames[None].color), (frames[b].z, frames[None].z),
+                         (frames[b].patch, frames[None].patch), (frames[b].uv, frames[None].uv),
+                         (frames[b].normal, frames[None].normal)):
+                assert x.tobytes() == y.tobytes(), (tile, b)
 
 
 def test_covered_pixels_are_counted_on_the_device(teapot, monkeypatch):
