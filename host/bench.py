@@ -618,10 +618,12 @@ def markdown(report):
         if any("generic" in s for s in d["sizes"]):
             L += ["", "specialised kernels against every feature compiled in (specialise off), interleaved:", "",
                   "| size | specialised ms median | generic ms median | generic / specialised | "
-                  "shade ms specialised | shade ms generic |", "|---" * 6 + "|"]
+                  "shading stage ms specialised | shading stage ms generic |", "|---" * 6 + "|"]
             for s in d["sizes"]:
                 g = s["generic"]
-                sh = lambda x: f"{x['stages']['shade']['ms_median']:.2f}" if "shade" in x["stages"] else "-"
+                # the stage that shades: shade (deferred), or write_tiles, which shades as it writes
+                stage = lambda x: "shade" if "shade" in x["stages"] else "write_tiles"
+                sh = lambda x: f"{stage(x)} {x['stages'][stage(x)]['ms_median']:.2f}" if stage(x) in x["stages"] else "-"
                 L.append(f"| {s['width']}x{s['height']} | {s['total_ms']['median']:.1f} | "
                          f"{g['total_ms']['median']:.1f} | {g['ratio_median']:.2f} | {sh(s)} | {sh(g)} |")
         if "reference" in d:
