@@ -40,8 +40,8 @@ BUCKET_GROUP = 256  # bucket_count, bucket_scatter, bucket_sort: the grid in mul
 SORT_GROUP = 16  # bucket_sort's work-group: a few hundred tiles, of uneven work
 TILE_GROUP = 1  # write_tiles work-items per group: a launch has tens to hundreds, of uneven work
 WRITE_TILES_PER_UNIT = 4  # write_tiles work-items a launch should have per compute unit (tile_band)
-LEAF_BYTES = LEAF_RECORD.itemsize + 24  # a listed leaf, its key (8 bytes), its rank in its tile (4), its
-                                        # key in its tile's range (8) and its place in the order (4)
+LEAF_BYTES = LEAF_RECORD.itemsize + 20  # a listed leaf, its key (8 bytes), its rank in its tile (4) and
+                                        # its key in its tile's range (8)
 
 
 class RenderError(RuntimeError):
@@ -213,7 +213,6 @@ def subdivide(queue, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf_g,
     leaf_cap = LEAF_LIST_CHUNKS * max_chunk
     leaves_g = scratch_buffer(ctx, "leaves", leaf_cap * LEAF_RECORD.itemsize)
     keys_g = scratch_buffer(ctx, "leaf_keys", leaf_cap * 8)
-    order_g = scratch_buffer(ctx, "leaf_order", leaf_cap * 4)
     rank_g = scratch_buffer(ctx, "leaf_rank", leaf_cap * 4)
     tile_keys_g = scratch_buffer(ctx, "tile_keys", leaf_cap * 8)
     n_stats = len(STAT_NAMES) + len(EXTRA_STATS)
@@ -247,16 +246,16 @@ def subdivide(queue, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf_g,
         bucket_count.set_args(keys_g, u32(0), tile_count_g, rank_g)
         bucket_scan.set_args(tile_count_g, u32(n_tiles), tile_start_g, tile_end_g)
         bucket_scatter.set_args(keys_g, u32(0), tile_start_g, rank_g, tile_keys_g)
-        bucket_sort.set_args(tile_keys_g, tile_start_g, tile_end_g, u32(n_tiles), order_g)
+        bucket_sort.set_args(tile_keys_g, tile_start_g, tile_end_g, u32(n_tiles))
         if owned:
             write_tiles.set_args(clip_g, leaves_g, tile_keys_g, tile_start_g, tile_end_g, u32(0), u32(0), u32(band), zbuf_g,
                                  stats_g, u32(ws), u32(hs), np.float32(near), world_g, *frame_args)
             return
-        write_leaves.set_args(clip_g, leaves_g, order_g, u32(0), u32(0), None, zbuf_g, stats_g, u32(ws),
+        write_leaves.set_args(clip_g, leaves_g, tile_keys_g, u32(0), u32(0), None, zbuf_g, stats_g, u32(ws),
                               u32(hs), np.float32(near), world_g)
-        commit.set_args(leaves_g, order_g, u32(0), u32(0), None, zbuf_g, zrec_g)
+        commit.set_args(leaves_g, tile_keys_g, u32(0), u32(0), None, zbuf_g, zrec_g)
         if payload_min is not None:
-            payload_min.set_args(leaves_g, order_g, u32(0), u32(0), None, zbuf_g)
+            payload_min.set_args(leaves_g, tile_keys_g, u32(0), u32(0), None, zbuf_g)
 
     def write_listed(n):
         """Bucket the n listed leaves by tile, nearest first in each (bound_split.cl: leaf_key,

@@ -495,8 +495,8 @@ inline void world_points(__global const world_patch* p, float3 c[16])
 
 /* Write a leaf's samples into the z-buffer, and those not already behind a nearer key into its
    out (leaf_out); counts the samples written, rejected and (REFINE) occluded. */
-inline void write_leaf(const float X[16], const float Y[16], const float W[16], sample_box box,
-                       work_item it, __global const world_patch* world, uint ws, float near, __global ulong* zbuf,
+inline void write_leaf(__global const clip_patch* patch, sample_box box, work_item it, uint nearest,
+                       __global const world_patch* world, uint ws, float near, __global ulong* zbuf,
                        leaf_out out, leaf_counts* c)
 {
 #if OWNED_TILES
@@ -508,6 +508,27 @@ inline void write_leaf(const float X[16], const float Y[16], const float W[16], 
     uint lu = LEVEL_U(it.levels), lv = LEVEL_V(it.levels);
     int count = min(box.ni * box.nj, (int)LEAF_SAMPLES);  /* the host sizes LEAF_SAMPLES to hold every leaf */
     uint n = 0u;
+    /* Early z, before anything else: the samples of the box, in row order, that do not already
+       hold a key nearer than any point of the leaf (`nearest`: leaf_nearest's bits; the leaves
+       arrive front to back within a tile, so most hidden ones find theirs covered). A leaf with
+       none is done without deriving its control points (a third of the teapot's leaves at
+       1024x1024). Without branches (the outcomes are unpredictable). */
+    ushort cand[LEAF_SAMPLES];
+    int nc = 0;
+    for (int k = 0, col = 0, row = 0; k < count; ++k, col = col + 1 < box.ni ? col + 1 : 0, row += !col) {
+        int open = zbuffer_depth_bits(zbuf, ZBUF_INDEX((uint)(box.i0 + col), (uint)(box.j0 + row), tiles_x)) >= nearest;
+        cand[nc] = (ushort)k;
+        nc += open;
+    }
+    c->occluded += (uint)(count - nc);
+    if (!nc) {
+#if !OWNED_TILES
+        out[0].sample = NO_SAMPLE;  /* no slots: commit reads up to the first NO_SAMPLE */
+#endif
+        return;
+    }
+    float X[16], Y[16], W[16];
+    subpatch(patch, it.u0, lu, it.v0, lv, X, Y, W);
 #if REFINE
     /* Newton on the net scaled by a power of two (the same roots; no overflow at any scale), in
        screen coordinates from the box's first sample: sample offsets are small integers, so the
@@ -520,11 +541,8 @@ inline void write_leaf(const float X[16], const float Y[16], const float W[16], 
         Ys[k] = k2 * Y[k] - y0 * Ws[k];
     }
     float3 Xc = centre_partials(Xs), Yc = centre_partials(Ys), Wc = centre_partials(Ws);
-    /* A sample whose depth is below `nearest` (float bits) already holds a nearer surface, and the
-       leaf cannot win it (leaf_nearest). */
     float wlo = W[0];
     for (int k = 1; k < 16; ++k) wlo = fmin(wlo, W[k]);
-    uint nearest = as_uint(leaf_nearest(W));
     /* The world patch's difference nets, for the normals. */
     float du[3][12], dv[3][12];
     for (int i = 0; i < 4; ++i)
@@ -539,11 +557,10 @@ inline void write_leaf(const float X[16], const float Y[16], const float W[16], 
                 dv[0][3 * i + j] = q.x - p.x; dv[1][3 * i + j] = q.y - p.y; dv[2][3 * i + j] = q.z - p.z;
             }
         }
-    /* The samples worth Newton (early z and the hull test), in row order: those not already
-       holding a nearer key (the leaves arrive front to back, so most hidden ones find theirs
-       covered) and inside the two slabs that bound the projected control net across its u and
-       v directions (the net's convex hull holds the surface's projection where every w > 0),
-       widened by HULL_MARGIN so that no sample Newton would accept is left out. */
+    /* Of those, the samples worth Newton: inside the two slabs that bound the projected control
+       net across its u and v directions (the net's convex hull holds the surface's projection
+       where every w > 0), widened by HULL_MARGIN so that no sample Newton would accept is left
+       out. */
     float nu_x = 0.0f, nu_y = 0.0f, nv_x = 0.0f, nv_y = 0.0f, lo_u = -INFINITY, hi_u = INFINITY, lo_v = -INFINITY,
           hi_v = INFINITY;
     if (wlo > 0.0f) {
@@ -568,26 +585,15 @@ inline void write_leaf(const float X[16], const float Y[16], const float W[16], 
             lo_u = lo_v = -INFINITY; hi_u = hi_v = INFINITY;
         }
     }
-    ushort cand[LEAF_SAMPLES];
-    int nc = 0, outside = 0, behind = 0;
-    /* without branches on CPUs (the outcomes are unpredictable); elsewhere the z-buffer is read
-       (atomically) only inside the slabs */
-    for (int k = 0, col = 0, row = 0; k < count; ++k, col = col + 1 < box.ni ? col + 1 : 0, row += !col) {
+    int listed = nc;
+    nc = 0;
+    for (int q = 0; q < listed; ++q) {
+        int k = cand[q], col = k % box.ni, row = k / box.ni;
         float a = nu_x * (float)col + nu_y * (float)row, b = nv_x * (float)col + nv_y * (float)row;
-        int in = a >= lo_u && a <= hi_u && b >= lo_v && b <= hi_v;
-        uint sample = ZBUF_INDEX((uint)(box.i0 + col), (uint)(box.j0 + row), tiles_x);
-#if OWNED_TILES
-        int open = zbuffer_depth_bits(zbuf, sample) >= nearest;
-#else
-        int open = in && zbuffer_depth_bits(zbuf, sample) >= nearest;
-#endif
         cand[nc] = (ushort)k;
-        nc += in & open;
-        outside += !in;
-        behind += in & !open;
+        nc += a >= lo_u && a <= hi_u && b >= lo_v && b <= hi_v;
     }
-    c->rejected += outside;
-    c->occluded += behind;
+    c->rejected += (uint)(listed - nc);
     /* A folding leaf: each of its (at most 4) samples gets 8 starts spread over the rectangle and
        keeps the nearest root found; otherwise the samples go in groups of 8. */
     int groups = box.folds ? nc : (nc + 7) / 8;
@@ -682,8 +688,8 @@ inline void write_leaf(const float X[16], const float Y[16], const float W[16], 
         rgb = (float3)(col.x.s0, col.y.s0, col.z.s0);
     }
 #endif
-    for (int k = 0; k < count; ++k) {
-        int a = k % box.ni, b = k / box.ni;
+    for (int q = 0; q < nc; ++q) {
+        int k = cand[q], a = k % box.ni, b = k / box.ni;
         uint i = (uint)(box.i0 + a), j = (uint)(box.j0 + b);
         float sx = (float)i + 0.5f, sy = (float)j + 0.5f;
         c->max_err = fmax(c->max_err, wc > near ? hypot(xc - sx, yc - sy) : INFINITY);
@@ -813,9 +819,10 @@ __kernel void bound_split(
 /* The leaf list bucketed by screen tile on the device, with no host round trip: bucket_count
    counts the leaves of each tile (each leaf's rank among them on the way), bucket_scan turns the
    counts into each tile's ranges, bucket_scatter puts each leaf at its rank in its tile's range of
-   tile_keys, and bucket_sort orders every range (nearest first) into `order`. The leaves of tile t
-   are then order[tile_start[t] .. tile_end[t]) (the host's argsort it replaces left the device
-   idle about 2.2 ms at 1024x1024; these take 0.5-0.7 ms). */
+   tile_keys, and bucket_sort orders every range, nearest first. The leaves of tile t are then the
+   low words of tile_keys[tile_start[t] .. tile_end[t]), their leaf_nearest bits the high words
+   (the host's argsort it replaces left the device idle about 2.2 ms at 1024x1024; these take
+   0.5-0.7 ms). */
 __kernel void bucket_count(__global const ulong* leaf_keys, uint n, __global uint* tile_count, __global uint* rank)
 {
     uint i = get_global_id(0);
@@ -862,10 +869,10 @@ __kernel void bucket_scatter(__global const ulong* leaf_keys, uint n, __global c
 }
 
 /* One work-item per tile: its range of tile_keys sorted (Shell sort, gaps 3h + 1: depth, then leaf
-   index, so the same order whatever ranks bucket_count's atomics gave), the leaf indices to order.
+   index, so the same order whatever ranks bucket_count's atomics gave).
    Shell sort in place since a tile holds tens to hundreds of leaves (at most 348 at 1024x1024). */
 __kernel void bucket_sort(__global ulong* tile_keys, __global const uint* tile_start,
-                          __global const uint* tile_end, uint n_tiles, __global uint* order)
+                          __global const uint* tile_end, uint n_tiles)
 {
     uint t = get_global_id(0);
     if (t >= n_tiles) return;
@@ -879,19 +886,16 @@ __kernel void bucket_sort(__global ulong* tile_keys, __global const uint* tile_s
             for (; j >= h && a[j - h] > v; j -= h) a[j] = a[j - h];
             a[j] = v;
         }
-    for (uint i = 0; i < n; ++i) order[lo + i] = (uint)a[i];
 }
 
-/* A listed leaf: its control points again, then write_leaf. */
-inline void write_listed(__global const clip_patch* patches, leaf_record r,
+/* A listed leaf, whose leaf_nearest has the float bits `nearest` (its sort key's low word). */
+inline void write_listed(__global const clip_patch* patches, leaf_record r, uint nearest,
                          __global const world_patch* world, uint ws, float near, __global ulong* zbuf,
                          leaf_out out, leaf_counts* c)
 {
     work_item it = r.item;
-    float X[16], Y[16], W[16];
-    subpatch(patches + it.patch, it.u0, LEVEL_U(it.levels), it.v0, LEVEL_V(it.levels), X, Y, W);
     sample_box box = {r.i0, r.j0, r.ni, r.nj, r.folds, r.k2};
-    write_leaf(X, Y, W, box, it, world + it.patch, ws, near, zbuf, out, c);
+    write_leaf(patches + it.patch, box, it, nearest, world + it.patch, ws, near, zbuf, out, c);
 }
 
 /* A work-item's counts into the statistics (`counters`: global or local). */
@@ -937,20 +941,8 @@ __kernel void write_tiles(
     leaf_counts c = {0u, 0u, 0u, 0u, 0.0f};
     for (uint tx = b * band; tx < min((b + 1u) * band, tiles_x); ++tx)
       for (uint k = tile_start[ty * tiles_x + tx]; k < tile_end[ty * tiles_x + tx]; ++k) {
-        /* A leaf none of whose box samples lacks a key nearer than any point of the leaf (behind
-           the leaves before it, front to back) is skipped before its control points are derived:
-           at 1024x1024 a third of the leaves, and the leaf writes took 0.93x the time. */
         ulong key = tile_keys[k];
-        uint nearest = (uint)(key >> 32);
-        leaf_record r = leaves[(uint)key];
-        int open = 0;
-        for (int j = r.j0; j < r.j0 + r.nj; ++j)
-            for (int i = r.i0; i < r.i0 + r.ni; ++i)
-                open |= zbuffer_depth_bits(zbuf, ZBUF_INDEX((uint)i, (uint)j, tiles_x)) >= nearest;
-        if (open)
-            write_listed(patches, r, world, ws, near, zbuf, &sink, &c);
-        else
-            c.occluded += (uint)(r.ni * r.nj);
+        write_listed(patches, leaves[(uint)key], (uint)(key >> 32), world, ws, near, zbuf, &sink, &c);
       }
     __global uint* counters = stats;
     ADD_LEAF_STATS(c);
@@ -959,7 +951,8 @@ __kernel void write_tiles(
 __kernel void write_leaves(
     __global const clip_patch* patches,  /* in: every patch, raster-homogeneous */
     __global const leaf_record* leaves,  /* in: the leaf list */
-    __global const uint* order,          /* in: leaves[order[first + i]], i < count: sorted by tile */
+    __global const ulong* tile_keys,     /* in: the leaves by tile (bucket_sort): leaf first + i, i < count,
+                                            is the low word of tile_keys[first + i] */
     uint first, uint count,
     __global leaf_slot* slots,           /* out: slots[LEAF_SAMPLES * i ...]: what leaf first + i wrote */
     __global ulong* zbuf,                /* in/out: the z-buffer, ws * hs keys */
@@ -976,9 +969,11 @@ __kernel void write_leaves(
     barrier(CLK_LOCAL_MEM_FENCE);
     __local uint* counters = lstats;
     leaf_counts c = {0u, 0u, 0u, 0u, 0.0f};
-    if (i < count)
-        write_listed(patches, leaves[order[first + i]], world, ws, near, zbuf, slots + (size_t)LEAF_SAMPLES * i,
-                     &c);
+    if (i < count) {
+        ulong key = tile_keys[first + i];
+        write_listed(patches, leaves[(uint)key], (uint)(key >> 32), world, ws, near, zbuf,
+                     slots + (size_t)LEAF_SAMPLES * i, &c);
+    }
     ADD_LEAF_STATS(c);
     barrier(CLK_LOCAL_MEM_FENCE);
     if (lid == 0) {

@@ -3,7 +3,7 @@
    levels) for the deferred shading pass. A later chunk's nearer leaf overwrites both.
 
    Only where the leaves are written with atomics (OWNED_TILES 0, bound_split.cl: write_leaves);
-   write_tiles stores the records itself.
+   write_tiles shades the samples it wins itself.
 
    Compile-time constants: LEAF_SAMPLES (slots per chunk item, see bound_split.cl), ZBUF_ATOMIC64
    (see zbuffer.h), TARGET_CLWB (see target.h). */
@@ -13,7 +13,7 @@
 
 /* Two-pass z-buffer only: the least payload among the leaves at the sample's depth. */
 __kernel void payload_min(
-    __global const leaf_record* leaves, __global const uint* order, uint first, uint count,
+    __global const leaf_record* leaves, __global const ulong* tile_keys, uint first, uint count,
     __global const leaf_slot* slots,
     __global ulong* zbuf)
 {
@@ -21,7 +21,7 @@ __kernel void payload_min(
     if (i >= count) return;
     __global const leaf_slot* mine = slots + (size_t)LEAF_SAMPLES * i;
     if (mine->sample == NO_SAMPLE) return;
-    work_item it = leaves[order[first + i]].item;
+    work_item it = leaves[(uint)tile_keys[first + i]].item;
     uint payload = item_hash(it.patch, it.u0, it.v0, it.levels);
     __global uint* words = (__global uint*)zbuf;
     for (uint k = 0; k < LEAF_SAMPLES && mine[k].sample != NO_SAMPLE; ++k)
@@ -31,7 +31,8 @@ __kernel void payload_min(
 
 __kernel void commit(
     __global const leaf_record* leaves,                       /* in: the leaf list */
-    __global const uint* order, uint first, uint count,       /* in: the chunk's leaves, leaves[order[first + i]] */
+    __global const ulong* tile_keys, uint first, uint count,  /* in: the chunk's leaves, the low words of
+                                                                 tile_keys[first + i] (bucket_sort) */
     __global const leaf_slot* slots,                          /* in: what each one wrote */
     __global const ulong* zbuf,                               /* in: keys after the chunk */
     __global hit_record* zrec)                                /* out: record of each sample's winner */
@@ -40,7 +41,7 @@ __kernel void commit(
     if (i >= count) return;
     __global const leaf_slot* mine = slots + (size_t)LEAF_SAMPLES * i;
     if (mine->sample == NO_SAMPLE) return;
-    work_item it = leaves[order[first + i]].item;
+    work_item it = leaves[(uint)tile_keys[first + i]].item;
     uint payload = item_hash(it.patch, it.u0, it.v0, it.levels);
     item_rect rect = rect_of(it);
     for (uint k = 0; k < LEAF_SAMPLES && mine[k].sample != NO_SAMPLE; ++k) {

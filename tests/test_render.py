@@ -315,7 +315,7 @@ def test_compaction_moves_segments_over_the_holes():
 
 def test_leaf_buckets_match_a_numpy_sort(teapot):
     """bucket_count, bucket_scan, bucket_scatter and bucket_sort (bound_split.cl) against numpy: the
-    leaves of each tile in order[tile_start[t] .. tile_end[t]), by least depth and then index, on
+    leaves of each tile in tile_keys[tile_start[t] .. tile_end[t]), by least depth and then index, on
     random keys with ties, empty tiles and one tile of 5,000 leaves (Shell sort's larger gaps)."""
     import pyopencl as cl
     dev = patchcl.device.select_device(None)
@@ -331,21 +331,23 @@ def test_leaf_buckets_match_a_numpy_sort(teapot):
     keys_g = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=keys)
     count_g = cl.Buffer(ctx, mf.READ_WRITE | mf.COPY_HOST_PTR, hostbuf=np.zeros(n_tiles, np.uint32))
     start_g, end_g = (cl.Buffer(ctx, mf.READ_WRITE, 4 * n_tiles) for _ in range(2))
-    rank_g, order_g = (cl.Buffer(ctx, mf.READ_WRITE, 4 * len(keys)) for _ in range(2))
+    rank_g = cl.Buffer(ctx, mf.READ_WRITE, 4 * len(keys))
     tile_keys_g = cl.Buffer(ctx, mf.READ_WRITE, 8 * len(keys))
     n, u32 = len(keys), np.uint32
     prog.bucket_count(queue, (n,), None, keys_g, u32(n), count_g, rank_g)
     prog.bucket_scan(queue, (64,), (64,), count_g, u32(n_tiles), start_g, end_g)
     prog.bucket_scatter(queue, (n,), None, keys_g, u32(n), start_g, rank_g, tile_keys_g)
-    prog.bucket_sort(queue, (n_tiles,), None, tile_keys_g, start_g, end_g, u32(n_tiles), order_g)
-    order, start, end, count = (np.empty(k, np.uint32) for k in (n, n_tiles, n_tiles, n_tiles))
-    for host, dev_buf in ((order, order_g), (start, start_g), (end, end_g), (count, count_g)):
+    prog.bucket_sort(queue, (n_tiles,), None, tile_keys_g, start_g, end_g, u32(n_tiles))
+    start, end, count = (np.empty(n_tiles, np.uint32) for _ in range(3))
+    sorted_keys = np.empty(n, np.uint64)
+    for host, dev_buf in ((sorted_keys, tile_keys_g), (start, start_g), (end, end_g), (count, count_g)):
         cl.enqueue_copy(queue, host, dev_buf)
     sizes = np.bincount(tile.astype(np.int64), minlength=n_tiles)
     assert np.array_equal(end - start, sizes) and np.array_equal(start, np.r_[0, np.cumsum(sizes)[:-1]])
     assert not count.any()                                   # reset for the next list
     want = np.lexsort((np.arange(n), depth, tile))           # by tile, then depth, then index
-    assert np.array_equal(order, want)
+    assert np.array_equal(sorted_keys & np.uint64(0xFFFFFFFF), want)       # the leaf index, low word
+    assert np.array_equal(sorted_keys >> np.uint64(32), depth[want])       # its depth bits, high word
 
 
 @pytest.mark.parametrize("owned, budget_mib", [(True, 0.15), (False, 1.0)])
