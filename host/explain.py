@@ -107,8 +107,9 @@ def features(scene, options, defines, zreason):
          ("specialise off: both written" if not options.specialise else "--aov") + " (AOV_NORMAL, AOV_UV)"),
         ("z-buffer", "atomic64" if d.get("ZBUF_ATOMIC64") else "two-pass", zreason + " (ZBUF_ATOMIC64)"),
         ("leaf writes", "by tile" if d.get("OWNED_TILES") else "atomic",
-         ("a CPU: one work-item per screen tile, four launches of tiles two apart, plain z-buffer writes"
-          if d.get("OWNED_TILES") else "not a CPU: one work-item per leaf, atomic_min, then commit")
+         ("a CPU: one work-item per row (or band of a row) of screen tiles, launches of rows two apart, plain "
+          "z-buffer writes, each sample shaded as it is won (no hit records, no shade pass)"
+          if d.get("OWNED_TILES") else "not a CPU: one work-item per leaf, atomic_min, then commit and shade")
          + " (OWNED_TILES, SORT_TILE)"),
         ("early z", "plain loads" if d.get("OWNED_TILES") else
          "relaxed loads" if d.get("ZBUF_RELAXED_LOAD") else "atomic OR",
