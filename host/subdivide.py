@@ -14,10 +14,11 @@ listed, halves classified) are read per chunk; arguments that stay for the frame
 
 Leaves go to a list of LEAF_LIST_CHUNKS * K items. When the next chunk could overflow it, and at the
 end, the device buckets the list by screen tile and orders each tile's leaves by their least
-control-point depth (nearest first; bound_split.cl: bucket_*), with no host round trip, so that
+depth (nearest first; bound_split.cl: leaf_nearest, bucket_*), with no host round trip, so that
 hidden leaves find their samples covered and skip Newton (early z). On CPUs write_tiles then takes
-one tile a work-item, in four launches of tiles two apart; elsewhere write_leaves runs over the
-list in pieces of at most LEAF_CHUNK leaves, each followed by commit.
+a row of tiles (or a band of one: tile_band) a work-item, in launches of rows two apart, and shades
+each sample it wins; elsewhere write_leaves runs over the list in pieces of at most LEAF_CHUNK
+leaves, each followed by commit.
 """
 from dataclasses import dataclass, field
 import math
