@@ -4,27 +4,44 @@
 #ifndef PATCHCL_BEZIER_H
 #define PATCHCL_BEZIER_H
 
-/* The 4x4 matrix (row-major) that maps the control points of a cubic on [0, 1] to those of its
-   restriction to [a, b]: its rows are the blossoms at (a,a,a), (a,a,b), (a,b,b), (b,b,b). */
-inline void restriction_matrix(float a, float b, float S[16])
+/* The 4x4 matrix that maps the control points of a cubic on [0, 1] to those of its restriction to
+   [a, b]: its rows are the blossoms at (a,a,a), (a,a,b), (a,b,b), (b,b,b). Kept as values (rows r,
+   columns c, both float4), so that it stays in registers: written to a private array and read
+   back in wider loads, it stalled on store forwarding. */
+typedef struct { float4 r0, r1, r2, r3; } mat4;
+
+inline mat4 restriction_rows(float a, float b)
 {
     float sa = 1.0f - a, sb = 1.0f - b;
-    S[0]  = sa * sa * sa;  S[1]  = 3.0f * a * sa * sa;               S[2]  = 3.0f * a * a * sa;               S[3]  = a * a * a;
-    S[4]  = sa * sa * sb;  S[5]  = sa * sa * b + 2.0f * a * sa * sb; S[6]  = a * a * sb + 2.0f * a * sa * b;  S[7]  = a * a * b;
-    S[8]  = sa * sb * sb;  S[9]  = a * sb * sb + 2.0f * sa * sb * b; S[10] = sa * b * b + 2.0f * a * sb * b;  S[11] = a * b * b;
-    S[12] = sb * sb * sb;  S[13] = 3.0f * b * sb * sb;               S[14] = 3.0f * b * b * sb;               S[15] = b * b * b;
+    mat4 S;
+    S.r0 = (float4)(sa * sa * sa, 3.0f * a * sa * sa, 3.0f * a * a * sa, a * a * a);
+    S.r1 = (float4)(sa * sa * sb, sa * sa * b + 2.0f * a * sa * sb, a * a * sb + 2.0f * a * sa * b, a * a * b);
+    S.r2 = (float4)(sa * sb * sb, a * sb * sb + 2.0f * sa * sb * b, sa * b * b + 2.0f * a * sb * b, a * b * b);
+    S.r3 = (float4)(sb * sb * sb, 3.0f * b * sb * sb, 3.0f * b * b * sb, b * b * b);
+    return S;
 }
 
-/* out = Su . C . Sv^T: the control points of one component of the subpatch. */
-inline void restrict_component(__global const float* c, const float Su[16], const float Sv[16], float out[16])
+inline mat4 transposed(mat4 S)
 {
-    float t[16];
+    mat4 T;
+    T.r0 = (float4)(S.r0.x, S.r1.x, S.r2.x, S.r3.x);
+    T.r1 = (float4)(S.r0.y, S.r1.y, S.r2.y, S.r3.y);
+    T.r2 = (float4)(S.r0.z, S.r1.z, S.r2.z, S.r3.z);
+    T.r3 = (float4)(S.r0.w, S.r1.w, S.r2.w, S.r3.w);
+    return T;
+}
+
+/* out = Su . C . Sv^T: the control points of one component of the subpatch (SvT = Sv transposed);
+   the same sums, in the same order, as one scalar at a time. */
+inline void restrict_component(__global const float* c, mat4 Su, mat4 SvT, float out[16])
+{
+    float4 c0 = vload4(0, c), c1 = vload4(1, c), c2 = vload4(2, c), c3 = vload4(3, c);
+    float4 t[4] = {Su.r0.x * c0 + Su.r0.y * c1 + Su.r0.z * c2 + Su.r0.w * c3,
+                   Su.r1.x * c0 + Su.r1.y * c1 + Su.r1.z * c2 + Su.r1.w * c3,
+                   Su.r2.x * c0 + Su.r2.y * c1 + Su.r2.z * c2 + Su.r2.w * c3,
+                   Su.r3.x * c0 + Su.r3.y * c1 + Su.r3.z * c2 + Su.r3.w * c3};
     for (int p = 0; p < 4; ++p)
-        for (int j = 0; j < 4; ++j)
-            t[4 * p + j] = Su[4 * p] * c[j] + Su[4 * p + 1] * c[4 + j] + Su[4 * p + 2] * c[8 + j] + Su[4 * p + 3] * c[12 + j];
-    for (int p = 0; p < 4; ++p)
-        for (int q = 0; q < 4; ++q)
-            out[4 * p + q] = t[4 * p] * Sv[4 * q] + t[4 * p + 1] * Sv[4 * q + 1] + t[4 * p + 2] * Sv[4 * q + 2] + t[4 * p + 3] * Sv[4 * q + 3];
+        vstore4(t[p].x * SvT.r0 + t[p].y * SvT.r1 + t[p].z * SvT.r2 + t[p].w * SvT.r3, p, out);
 }
 
 /* Halving one component of a net, in place, along u (rows i) or v (columns j), keeping the lower or

@@ -105,12 +105,11 @@ inline void subpatch(__global const clip_patch* patch, uint u0, uint lu, uint v0
     halve_path(W, u0, lu, v0, lv);
     return;
 #endif
-    float Su[16], Sv[16];
-    restriction_matrix(ldexp((float)u0, -(int)lu), ldexp((float)(u0 + 1u), -(int)lu), Su);
-    restriction_matrix(ldexp((float)v0, -(int)lv), ldexp((float)(v0 + 1u), -(int)lv), Sv);
-    restrict_component(patch->x, Su, Sv, X);
-    restrict_component(patch->y, Su, Sv, Y);
-    restrict_component(patch->w, Su, Sv, W);
+    mat4 Su = restriction_rows(ldexp((float)u0, -(int)lu), ldexp((float)(u0 + 1u), -(int)lu));
+    mat4 SvT = transposed(restriction_rows(ldexp((float)v0, -(int)lv), ldexp((float)(v0 + 1u), -(int)lv)));
+    restrict_component(patch->x, Su, SvT, X);
+    restrict_component(patch->y, Su, SvT, Y);
+    restrict_component(patch->w, Su, SvT, W);
 }
 
 /* The larger side of the projected box of a subpatch; infinite where it reaches behind the near plane. */

@@ -26,7 +26,7 @@ The three forms, each run in float32 and in float64 from the same float32-rounde
   S[0][2] = P_vv(0,0), S[2][2] = P_uuvv(0,0), and S = T C T^T with the 1-D map T of
   `bezier_to_catmull`. The initial state is computed in float64 from the (float32-rounded) net
   and rounded once to the working dtype, as a host would upload it.
-* **restriction**: what kernels/bezier.h does (restriction_matrix, restrict_component;
+* **restriction**: what kernels/bezier.h does (restriction_rows, restrict_component;
   host/reference.py restriction_matrices): nothing is carried; each subpatch
   [u0, u0+1] 2^-lu x [v0, v0+1] 2^-lv is re-derived from the original net by two 4x4 matrices of
   blossoms, computed in the working dtype in the kernel's operation order (no fused multiply-add;
