@@ -244,8 +244,8 @@ def bench_device(scene, spec, args, base):
             for _ in range(args.warmup):
                 patchcl.render(scene, opts)
         stats = {name: [] for name, _ in variants}
-        for _ in range(args.runs):                          # interleaved: side by side
-            for name, opts in variants:
+        for i in range(args.runs):                          # interleaved, in alternating order: side by side
+            for name, opts in (variants if i % 2 == 0 else variants[::-1]):
                 r = patchcl.render(scene, opts)
                 stats[name].append(r.stats)
                 if name == "primary":
