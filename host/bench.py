@@ -452,11 +452,14 @@ def _run_peer(python, script, bpt, level, w, h, reps, warmup, prefix, timeout=30
         return None, f"unreadable peer output: {p.stdout.strip()[-200:]!r}"
 
 
-def _ours_block(scene, row, base, w, h, runs):
-    """Totals (ms) of `runs` renders of one size on one bench row's device."""
+def _ours_block(scene, row, base, w, h, args):
+    """Totals (ms) of args.runs renders of one size on one bench row's device, with the options of
+    its timed renders (bench_device: specialised under --specialise-compare)."""
     import patchcl
     opts = dataclasses.replace(base, width=w, height=h, device=row["spec"])
-    return [patchcl.render(scene, opts).stats.total_ms for _ in range(runs)]
+    if args.specialise_compare:
+        opts.specialise = True
+    return [patchcl.render(scene, opts).stats.total_ms for _ in range(args.runs)]
 
 
 def bench_peers(scene, args, base, rows, results):
@@ -478,7 +481,7 @@ def bench_peers(scene, args, base, rows, results):
         bpt = Path(tmp, "scene.bpt")
         write_bpt(bpt, scene.patches)            # the scene's own world-space patches
         for (w, h) in args.sizes:
-            block = {row["spec"]: _ours_block(scene, row, base, w, h, args.runs) for row in rows
+            block = {row["spec"]: _ours_block(scene, row, base, w, h, args) for row in rows
                      if (row["spec"], (w, h)) in results}
             for level in args.peer_levels:
                 _say(args, f"peer: {w}x{h}, tessellation level {level}")
@@ -503,7 +506,7 @@ def bench_peers(scene, args, base, rows, results):
                     if r is None:
                         continue
                     before = block[row["spec"]]
-                    block[row["spec"]] = _ours_block(scene, row, base, w, h, args.runs)
+                    block[row["spec"]] = _ours_block(scene, row, base, w, h, args)
                     ours_ms = _median(before + block[row["spec"]])
                     peer_total = res["frame_ms_median"] + res["readback_ms_median"]
                     entry["ours"].append({"device": row["device"], "spec": row["spec"], "ours_ms_median": ours_ms,

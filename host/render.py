@@ -145,7 +145,7 @@ def render(scene, options=None):
     frame_bytes = (tiled * (8 + (0 if cpu else HIT_RECORD.itemsize))
                    + n * (16 + 4 + 12 * (len(options.aovs) if options.specialise else 2)))
     limit = min(dev.global_mem_size * MAX_FRAME_BYTES_FRACTION, dev.max_mem_alloc_size * 4)
-    if frame_bytes > limit or tiled * HIT_RECORD.itemsize > dev.max_mem_alloc_size or tiled >= 2**32:
+    if frame_bytes > limit or tiled * (8 if cpu else HIT_RECORD.itemsize) > dev.max_mem_alloc_size or tiled >= 2**32:
         raise RenderError(f"a {width}x{height} image needs {frame_bytes / 2**30:.2f} GiB of frame buffers; "
                           f"{devmod.describe(dev)} allows {limit / 2**30:.2f} GiB")
     atomic64 = _zbuffer_mode(dev, options)
@@ -192,8 +192,12 @@ def render(scene, options=None):
     if len(world_np):
         events.append(("upload", cl.enqueue_copy(queue, world_g, world_np, is_blocking=False)))
     shading = shading_args(ctx, scene, pieces, view)
-    sub = subdivide(queue, programs, clip_g, world_g, len(clip_np), width, height, view.near,
-                    zbuf_g, zrec_g, shading + tuple(outputs_g.values()), options)
+    try:
+        sub = subdivide(queue, programs, clip_g, world_g, len(clip_np), width, height, view.near,
+                        zbuf_g, zrec_g, shading + tuple(outputs_g.values()), options)
+    except BaseException:
+        queue.finish()   # the clear writes into the result arrays (zero-copy): not freed under it
+        raise
     if not owned:
         events.append(("shade", shade(queue, programs["shade"], zbuf_g, zrec_g, world_g, scene, width, height,
                                       shading, outputs_g)))

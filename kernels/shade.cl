@@ -61,8 +61,10 @@ __kernel void shade(
 }
 
 /* The frame before the leaves are written (CPUs): every key empty (ZBUF_EMPTY) and every pixel
-   background; a work-item per run of 8 pixels of a row, in vector stores (the keys of a run are
-   consecutive where SORT_TILE is a multiple of 8). */
+   the background; a work-item per run of 8 pixels of a row, in vector stores (the keys of a run
+   are consecutive where SORT_TILE is a multiple of 8), non-temporal on x86 CPUs (shading.h:
+   STORE8). Those are weakly ordered: each work-group ends with a store fence (a work-group runs
+   on one thread; a fence a row took the clear 1.5x as long). */
 __kernel void clear_frame(
     __global ulong* zbuf,                    /* out: the z-buffer (zbuffer.h: ZBUF_INDEX) */
     float4 background,                       /* colour of empty pixels */
@@ -70,25 +72,30 @@ __kernel void clear_frame(
     OUTPUT_ARGS)
 {
     uint x0 = 8u * get_global_id(0), y = get_global_id(1);
-    if (x0 >= width || y >= height) return;
-    const frame_outputs o = OUTPUTS_FROM_ARGS;
-    uint tiles_x = (width + SORT_TILE - 1u) / SORT_TILE;
+    if (x0 < width && y < height) {
+        const frame_outputs o = OUTPUTS_FROM_ARGS;
+        uint tiles_x = (width + SORT_TILE - 1u) / SORT_TILE;
 #if SORT_TILE % 8 == 0
-    __global ulong* keys = zbuf + ZBUF_INDEX(x0, y, tiles_x);  /* 64-byte aligned; the padding is never read */
-#if defined(__clang__) && defined(__x86_64__)
-    __builtin_nontemporal_store((ulong8)(ZBUF_EMPTY), (__global ulong8*)keys);
+        __global ulong* keys = zbuf + ZBUF_INDEX(x0, y, tiles_x);  /* 64-byte aligned; the padding is never read */
+#if NONTEMPORAL_STORES
+        __builtin_nontemporal_store((ulong8)(ZBUF_EMPTY), (__global ulong8*)keys);
 #else
-    vstore8((ulong8)(ZBUF_EMPTY), 0, keys);
+        vstore8((ulong8)(ZBUF_EMPTY), 0, keys);
 #endif
 #else
-    for (uint i = x0; i < min(x0 + 8u, width); ++i) zbuf[ZBUF_INDEX(i, y, tiles_x)] = ZBUF_EMPTY;
+        for (uint i = x0; i < min(x0 + 8u, width); ++i) zbuf[ZBUF_INDEX(i, y, tiles_x)] = ZBUF_EMPTY;
 #endif
-    if (x0 + 8u <= width) {
-        write_background8(&o, y * width + x0, background.xyz);
-        return;
+        if (x0 + 8u <= width)
+            write_background8(&o, y * width + x0, background.xyz);
+        else
+            for (uint i = x0; i < width; ++i)
+                write_background(&o, y * width + i, background.xyz);
     }
-    for (uint i = x0; i < width; ++i)
-        write_background(&o, y * width + i, background.xyz);
+#if NONTEMPORAL_STORES
+    barrier(CLK_GLOBAL_MEM_FENCE);
+    if (get_local_id(0) == 0 && get_local_id(1) == 0)
+        __builtin_ia32_sfence();
+#endif
 }
 
 #if TARGET_CLWB

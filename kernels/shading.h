@@ -118,8 +118,14 @@ inline void write_background(const frame_outputs* o, uint s, float3 background)
 }
 
 /* 8 floats at p, p 32-byte aligned when `aligned`: a non-temporal store on x86 CPUs (no read for
-   ownership of the line, and no cache pollution), else vstore8. */
+   ownership of the line, and no cache pollution; weakly ordered: the writer fences after them,
+   shade.cl: clear_frame), else vstore8. */
 #if defined(__clang__) && defined(__x86_64__)
+#define NONTEMPORAL_STORES 1
+#else
+#define NONTEMPORAL_STORES 0
+#endif
+#if NONTEMPORAL_STORES
 #define STORE8(v, p, aligned)                                                                          \
     do {                                                                                               \
         if (aligned) __builtin_nontemporal_store((v), (__global float8*)(p));                          \
