@@ -23,6 +23,7 @@ from .shade import clear_frame, output_planes, read_outputs, shade, shading_args
 from .subdivide import RenderError, collect_counts, subdivide
 
 MAX_FRAME_BYTES_FRACTION = 0.5  # of the device's global memory, for the frame buffers
+PROFILE_START, PROFILE_END = cl.profiling_info.START, cl.profiling_info.END
 
 
 class RenderWarning(UserWarning):
@@ -208,7 +209,9 @@ def render(scene, options=None):
 
     stage_ms, launches = {}, {}
     for stage, ev in events + sub.events + read_events:
-        stage_ms[stage] = stage_ms.get(stage, 0.0) + 1e-6 * (ev.profile.end - ev.profile.start)
+        # get_profiling_info, not ev.profile.*: a tenth of the host time for the frame's 20-odd events
+        stage_ms[stage] = stage_ms.get(stage, 0.0) + 1e-6 * (ev.get_profiling_info(PROFILE_END)
+                                                              - ev.get_profiling_info(PROFILE_START))
         launches[stage] = launches.get(stage, 0) + 1
     stats = RenderStats(
         device=devmod.describe(dev), width=width, height=height, patches=len(scene.patches),
