@@ -53,8 +53,8 @@ class RenderStats:
     covered_pixels: int
     samples_written: int                  # leaf samples written into the z-buffer (overdraw included)
     samples_rejected: int                 # refine: samples in a leaf's bound its surface misses
-    samples_occluded: int                 # samples in a leaf's bound behind nearer keys, skipped (refine: per
-                                          # sample; CPUs, either mode: leaves with every sample behind)
+    samples_occluded: int                 # samples in a leaf's bound behind nearer keys, skipped (early z,
+                                          # before the slabs; a leaf with all behind derives nothing)
     leaf_sorts: int                       # times the leaf list was sorted front to back and written
     error_bound_px: float                 # guaranteed sample-to-surface distance (device.error_bound)
     max_error_px: float                   # the largest such distance measured over written samples

@@ -95,8 +95,7 @@ typedef struct {
 #define STAT_REJECTED   11  /* REFINE: samples in a leaf's bound that its surface does not reach
                                (outside its net's slabs, or no Newton root on the leaf) */
 #define STAT_OCCLUDED   12  /* samples in a leaf's bound skipped because the z-buffer already held a
-                               key nearer than any point of the leaf (REFINE: per sample;
-                               write_tiles, either mode: every sample of a leaf wholly behind) */
+                               key nearer than any point of the leaf (early z, before the slabs) */
 #define STAT_COVERED    13  /* samples that were empty when a leaf wrote them: the covered samples */
 #define STAT_MAX_ERROR  14  /* float bits of the largest screen distance, in samples, between a written
                                sample and the projection of the surface point recorded for it */

@@ -154,9 +154,8 @@ def test_leaf_size_and_refine_match_float64_reference(teapot, leaf_size, refine)
     assert same.mean() >= 0.99
     duv = np.abs(r.uv - ref.uv()).max(-1)[both][same]
     assert np.percentile(duv, 99) <= (1e-5 if refine else 1e-6)
-    # Every sample in a leaf's bound is written, rejected or skipped behind a nearer key (early z:
-    # per sample with refinement, whole leaves on CPUs in either mode; how many depends on the order
-    # leaves run in, so only bounded here).
+    # Every sample in a leaf's bound is written, rejected or skipped behind a nearer key (early z,
+    # per sample, in either mode; how many depends on the order leaves run in, so only bounded here).
     st = r.stats
     tested, ref_tested = st.samples_written + st.samples_rejected + st.samples_occluded, ref.samples_written + ref.samples_rejected
     assert abs(tested - ref_tested) <= 0.003 * ref_tested
