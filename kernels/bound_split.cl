@@ -683,7 +683,7 @@ inline void write_leaf(__global const clip_patch* patch, sample_box box, work_it
         world_points(world, c);
         patch_jet j = evaluate_jet(c, u, v);
         nrm = surface_normal(j, u, v, c);
-        lanes3 col = shade_points(&out->sh, &m, (lanes3){j.p.x, j.p.y, j.p.z}, (lanes3){nrm.x, nrm.y, nrm.z});
+        lanes3 col = shade_points(&out->sh, &m, splat3(j.p), splat3(nrm));
         rgb = (float3)(col.x.s0, col.y.s0, col.z.s0);
     }
 #endif

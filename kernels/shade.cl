@@ -52,11 +52,11 @@ __kernel void shade(
         patch_jet j = evaluate_jet(c, u, v);
         n = surface_normal(j, u, v, c);
 #if !REFINE
-        P = (lanes3){j.p.x, j.p.y, j.p.z};
+        P = splat3(j.p);
 #endif
     }
     const material m = materials[patch_material[r.patch]];
-    lanes3 col = shade_points(&sh, &m, P, (lanes3){n.x, n.y, n.z});
+    lanes3 col = shade_points(&sh, &m, P, splat3(n));
     write_pixel(&o, s, (float3)(col.x, col.y, col.z), Z, n, r.patch, u, v);
 }
 

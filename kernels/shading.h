@@ -158,6 +158,13 @@ inline void write_background8(const frame_outputs* o, uint s, float3 bg)
 
 typedef struct { lanes x, y, z; } lanes3;
 
+/* A float3 in every lane (explicit: no implicit scalar-to-vector widening in initialisers). */
+inline lanes3 splat3(float3 v)
+{
+    lanes3 r = {(lanes)(v.x), (lanes)(v.y), (lanes)(v.z)};
+    return r;
+}
+
 inline lanes dot3(lanes3 a, lanes3 b) { return a.x * b.x + a.y * b.y + a.z * b.z; }
 
 /* a / |a|, scaled first so that the square neither overflows nor underflows; 0 for 0. */
@@ -237,11 +244,10 @@ inline lanes3 shade_points(const shading* sh, const material* m, lanes3 P, lanes
 #endif
     float3 base = vload3(0, m->color), spec_color = vload3(0, m->specular_color);
     float3 a = (m->ka * base) * sh->ambient.xyz;
-    lanes3 col = {a.x, a.y, a.z};
+    lanes3 col = splat3(a);
     for (int k = 0; k < LIGHTS_DISTANT; ++k) {
         float3 radiance = vload3(2 * k, sh->lights), L = vload3(2 * k + 1, sh->lights);
-        lanes3 c = phong(n, V, (lanes3){L.x, L.y, L.z}, (lanes3){radiance.x, radiance.y, radiance.z}, m, base,
-                         spec_color);
+        lanes3 c = phong(n, V, splat3(L), splat3(radiance), m, base, spec_color);
         col.x += c.x; col.y += c.y; col.z += c.z;
     }
     for (int k = LIGHTS_DISTANT; k < LIGHTS_DISTANT + LIGHTS_POINT; ++k) {
