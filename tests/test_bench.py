@@ -181,3 +181,16 @@ def test_explain_refuses_a_device_that_is_not_there():
     p = run("patchcl", "explain", str(TEAPOT), "--device", "no-such-device")
     assert p.returncode == 1 and "patchcl: error: --device 'no-such-device'" in p.stderr
     assert "Traceback" not in p.stderr
+
+
+def test_ab_trees_compares_a_tree_with_itself_and_refuses_a_folder_that_is_not_one(tmp_path):
+    """tools/ab_trees.py: the installed package against this source tree renders the same frame
+    (the kernels are deterministic) and prints a ratio for each; a folder without host/ and kernels/
+    is refused by name."""
+    p = run(sys.executable, str(ROOT / "tools" / "ab_trees.py"), str(ROOT), "--size", "24", "--runs", "2")
+    assert p.returncode == 0, p.stderr
+    lines = p.stdout.splitlines()
+    assert lines[0] == "identical colour True, depth True; pixels differing in colour: 0"
+    assert len(lines) == 3 and lines[1].startswith("A (installed): frame ") and "x), fastest" in lines[2]
+    p = run(sys.executable, str(ROOT / "tools" / "ab_trees.py"), str(tmp_path), "--runs", "1")
+    assert p.returncode != 0 and f"{tmp_path}: not a patchcl source tree" in p.stderr
