@@ -31,6 +31,8 @@
      SORT_TILE       uint  the side of the screen tiles the leaf list is sorted by (leaf_key); at
                            least a leaf box's side, MAX_LEAF_SIZE + 1 samples (host/device.py)
      ZBUF_ATOMIC64   0|1   see zbuffer.h
+     N_DISTANT, N_POINT, HAS_SPECULAR, SPECULAR_POWER, SPECULAR_CUTOFF, TWO_SIDED, AOV_NORMAL, AOV_UV
+                           see shading.h (OWNED_TILES: write_tiles shades the samples it wins)
 
    The bound: with every control point in front of the near plane (w > near) the patch lies in the
    convex hull of its projected control points, so their box holds the subpatch's screen image.

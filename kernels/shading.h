@@ -3,7 +3,8 @@
    (write_tiles, CPUs: the samples a leaf wins are shaded at once, 8 in lanes, with no hit records
    written and read back). The includer defines `lanes` (float, or float8) and `lane_mask` (int, or
    int8) first: every function here is written so that it means the same for one lane and for 8
-   (comparisons through isgreater and select, no branches on lanes), and gives the same bits.
+   (comparisons through isgreater and select, no branches on lanes); on PoCL the two give the same
+   bits (tests/test_render.py compares the CPU's and the GPU's paths).
 
    Compile-time constants (host/device.py: kernel_defines):
      N_DISTANT     int   distant lights; lights[] holds (colour * intensity, unit vector to light);
