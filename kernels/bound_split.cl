@@ -97,6 +97,23 @@ inline void halve_path(float c[16], uint u0, uint lu, uint v0, uint lv)
 #endif
 }
 
+/* The least and the greatest of 8 values, NaNs ignored (fmin, fmax), by halves: a chain of 3, not
+   7 (classify spent a third of its time in such chains over the 16 points of a net). 16 values
+   go in as two float8 halves: 512-bit vectors would slow the core's clock on some x86 CPUs. */
+inline float min8(float8 a)
+{
+    float4 b = fmin(a.lo, a.hi);
+    float2 c = fmin(b.lo, b.hi);
+    return fmin(c.x, c.y);
+}
+
+inline float max8(float8 a)
+{
+    float4 b = fmax(a.lo, a.hi);
+    float2 c = fmax(b.lo, b.hi);
+    return fmax(c.x, c.y);
+}
+
 inline void subpatch(__global const clip_patch* patch, uint u0, uint lu, uint v0, uint lv,
                      float X[16], float Y[16], float W[16])
 {
@@ -144,8 +161,8 @@ inline int bound_stalled(__global const clip_patch* patch, work_item it, uint lu
    neither overflow nor underflow in float32 at any scene scale, and nothing rounds differently. */
 inline float net_scale(const float X[16], const float Y[16], const float W[16])
 {
-    float m = 0.0f;
-    for (int k = 0; k < 16; ++k) m = fmax(m, fmax(fabs(X[k]), fmax(fabs(Y[k]), fabs(W[k]))));
+    float m = max8(fmax(fmax(fmax(fabs(vload8(0, X)), fabs(vload8(1, X))), fmax(fabs(vload8(0, Y)), fabs(vload8(1, Y)))),
+                        fmax(fabs(vload8(0, W)), fabs(vload8(1, W)))));
     return m > 0.0f ? ldexp(1.0f, -ilogb(m)) : 1.0f;
 }
 
@@ -218,8 +235,8 @@ inline int classify(__global const clip_patch* patch, work_item it, uint ws, uin
     uint lu = LEVEL_U(it.levels), lv = LEVEL_V(it.levels);
     subpatch(patch, it.u0, lu, it.v0, lv, X, Y, W);
 
-    float wmin = W[0], wmax = W[0];
-    for (int k = 1; k < 16; ++k) { wmin = fmin(wmin, W[k]); wmax = fmax(wmax, W[k]); }
+    float8 W0 = vload8(0, W), W1 = vload8(1, W);
+    float wmin = min8(fmin(W0, W1)), wmax = max8(fmax(W0, W1));
     if (!(wmax > near))
         return CLS_BEHIND;
     int straddles = !(wmin > near);
@@ -242,12 +259,10 @@ inline int classify(__global const clip_patch* patch, work_item it, uint ws, uin
             }
         }
     } else {
-        for (int k = 0; k < 16; ++k) {
-            x[k] = X[k] / W[k];
-            y[k] = Y[k] / W[k];
-            xmin = fmin(xmin, x[k]); xmax = fmax(xmax, x[k]);
-            ymin = fmin(ymin, y[k]); ymax = fmax(ymax, y[k]);
-        }
+        float8 x0 = vload8(0, X) / W0, x1 = vload8(1, X) / W1, y0 = vload8(0, Y) / W0, y1 = vload8(1, Y) / W1;
+        vstore8(x0, 0, x); vstore8(x1, 1, x); vstore8(y0, 0, y); vstore8(y1, 1, y);
+        xmin = fmin(xmin, min8(fmin(x0, x1))); xmax = fmax(xmax, max8(fmax(x0, x1)));
+        ymin = fmin(ymin, min8(fmin(y0, y1))); ymax = fmax(ymax, max8(fmax(y0, y1)));
     }
     if (xmax < 0.0f || ymax < 0.0f || xmin > (float)ws || ymin > (float)hs)
         return CLS_OFFSCREEN;
@@ -302,47 +317,53 @@ inline int classify(__global const clip_patch* patch, work_item it, uint ws, uin
                            clamped onto it; one farther out belongs to the neighbouring leaf (or
                            patch), whose bound holds the sample too and finds it there */
 
+/* A cubic's Bernstein coefficients b0..b3 as power-basis ones: sum_k c_k t^k. */
+inline void power4(float b0, float b1, float b2, float b3, float* c0, float* c1, float* c2, float* c3)
+{
+    *c0 = b0; *c1 = 3.0f * (b1 - b0); *c2 = 3.0f * ((b0 - b1) - (b1 - b2)); *c3 = (b3 - b0) + 3.0f * (b1 - b2);
+}
+
+/* A net in the power basis: P[4 i + j] is the coefficient of s^i t^j (Newton evaluates it by
+   Horner's rule: 0.6x the operations of the Bernstein sums with their derivative weights). */
+inline void power_net(const float C[16], float P[16])
+{
+    float T[16];
+    for (int i = 0; i < 4; ++i)
+        power4(C[4 * i], C[4 * i + 1], C[4 * i + 2], C[4 * i + 3], &T[4 * i], &T[4 * i + 1], &T[4 * i + 2], &T[4 * i + 3]);
+    for (int j = 0; j < 4; ++j)
+        power4(T[j], T[4 + j], T[8 + j], T[12 + j], &P[j], &P[4 + j], &P[8 + j], &P[12 + j]);
+}
+
+/* sum_ij p_ij s^i t^j and its partials (Horner's rule, the derivative alongside). */
+inline void power_partials8(const float p[16], lanes s, lanes t, lanes* f, lanes* fs, lanes* ft)
+{
+    lanes r[4], rt[4];
+    for (int i = 0; i < 4; ++i) {
+        lanes v = p[4 * i + 3], d = v;
+        v = v * t + p[4 * i + 2];
+        d = d * t + v;
+        v = v * t + p[4 * i + 1];
+        d = d * t + v;
+        r[i] = v * t + p[4 * i];
+        rt[i] = d;
+    }
+    lanes v = r[3], d = v, w = rt[3];
+    v = v * s + r[2]; d = d * s + v; w = w * s + rt[2];
+    v = v * s + r[1]; d = d * s + v; w = w * s + rt[1];
+    *f = v * s + r[0]; *fs = d; *ft = w * s + rt[0];
+}
+
 /* Newton on (s, t) in the leaf's rectangle for the surface points that project onto 8 samples at
    once (sx, sy: one lane each, so that the arithmetic is SIMD even where the compiler does not
    vectorise across work-items): the zeros of F = X - sx W, G = Y - sy W, bicubic in the leaf's own
    control points, from the start (a, b) of each lane (linear_start: one Newton step from the
    centre, from values the leaf computes once; or several starts for one sample). Each iteration
-   evaluates F, G, W at the lane's point; a lane stops with a residual below REFINE_STOP, after a step below
+   evaluates X, Y, W and their partials at the lane's point (power_partials8 on the leaf's nets in
+   the power basis) and forms F, G from them; a lane stops with a residual below REFINE_STOP, after a step below
    1e-4 of the leaf (the next one would be below float32 rounding), where the Jacobian vanishes,
    or from its fourth point on, 3/4 of the leaf outside its rectangle (a miss).
    Sets s, t, the depth W(s, t) and the residual in samples at the last point evaluated; returns
    the lanes (-1) that converged onto the part of the patch in front of the near plane. */
-inline void bernstein3_d8(lanes t, lanes B[4], lanes D[4])
-{
-    lanes s = 1.0f - t;
-    B[0] = s * s * s; B[1] = 3.0f * t * s * s; B[2] = 3.0f * t * t * s; B[3] = t * t * t;
-    D[0] = -3.0f * s * s; D[1] = 3.0f * s * (s - 2.0f * t); D[2] = 3.0f * t * (2.0f * s - t); D[3] = 3.0f * t * t;
-}
-
-/* The value and partials of sum_ij Bs_i Bt_j (c_ij - q w_ij), q one per lane. */
-inline void offset_partials8(const float c[16], const float w[16], lanes q, const lanes Bs[4],
-                             const lanes Ds[4], const lanes Bt[4], const lanes Dt[4],
-                             lanes* f, lanes* fs, lanes* ft)
-{
-    *f = *fs = *ft = 0.0f;
-    for (int i = 0; i < 4; ++i) {
-        lanes r0 = c[4 * i] - q * w[4 * i], r1 = c[4 * i + 1] - q * w[4 * i + 1];
-        lanes r2 = c[4 * i + 2] - q * w[4 * i + 2], r3 = c[4 * i + 3] - q * w[4 * i + 3];
-        lanes a = Bt[0] * r0 + Bt[1] * r1 + Bt[2] * r2 + Bt[3] * r3;
-        lanes b = Dt[0] * r0 + Dt[1] * r1 + Dt[2] * r2 + Dt[3] * r3;
-        *f += Bs[i] * a; *fs += Ds[i] * a; *ft += Bs[i] * b;
-    }
-}
-
-/* The value of sum_ij Bs_i Bt_j c_ij. */
-inline lanes value8(const float c[16], const lanes Bs[4], const lanes Bt[4])
-{
-    lanes v = 0.0f;
-    for (int i = 0; i < 4; ++i)
-        v += Bs[i] * (Bt[0] * c[4 * i] + Bt[1] * c[4 * i + 1] + Bt[2] * c[4 * i + 2] + Bt[3] * c[4 * i + 3]);
-    return v;
-}
-
 /* A component's value and partials at the parameter centre: (v, d/ds, d/dt). */
 inline float3 centre_partials(const float c[16])
 {
@@ -365,15 +386,16 @@ inline void linear_start(float3 Xc, float3 Yc, float3 Wc, lanes sx, lanes sy, la
 inline lane_mask refine8(const float X[16], const float Y[16], const float W[16], lanes a, lanes b,
                          lanes sx, lanes sy, float near, lanes* s, lanes* t, lanes* depth, lanes* err)
 {
-    lanes f, fs, ft, g, gs, gt, det;
-    lanes Bs[4], Ds[4], Bt[4], Dt[4];
+    lanes f, fs, ft, g, gs, gt, det, wv, ws, wt;
     lane_mask live = (lane_mask)(-1), last = (lane_mask)(0);
     lanes e2 = 0.0f, w = 0.0f;  /* squared residual (times w^2) and depth at each lane's last point */
     for (int n = 0;; ++n) {
-        bernstein3_d8(a, Bs, Ds); bernstein3_d8(b, Bt, Dt);
-        offset_partials8(X, W, sx, Bs, Ds, Bt, Dt, &f, &fs, &ft);
-        offset_partials8(Y, W, sy, Bs, Ds, Bt, Dt, &g, &gs, &gt);
-        w = select(w, value8(W, Bs, Bt), live);
+        power_partials8(X, a, b, &f, &fs, &ft);
+        power_partials8(Y, a, b, &g, &gs, &gt);
+        power_partials8(W, a, b, &wv, &ws, &wt);
+        f -= sx * wv; fs -= sx * ws; ft -= sx * wt;
+        g -= sy * wv; gs -= sy * ws; gt -= sy * wt;
+        w = select(w, wv, live);
         e2 = select(e2, f * f + g * g, live);
         live &= ~last & isgreater(e2, (REFINE_STOP * REFINE_STOP) * (w * w));
         /* From the fourth point on, a lane 3/4 of the leaf outside its rectangle has missed the
@@ -458,8 +480,8 @@ typedef __global leaf_slot* leaf_out;
    the eye. Written samples have at least this depth, with refinement or without (the centre's). */
 inline float leaf_nearest(const float W[16])
 {
-    float wlo = W[0], whi = W[0];
-    for (int k = 1; k < 16; ++k) { wlo = fmin(wlo, W[k]); whi = fmax(whi, W[k]); }
+    float8 W0 = vload8(0, W), W1 = vload8(1, W);
+    float wlo = min8(fmin(W0, W1)), whi = max8(fmax(W0, W1));
     return fmax(wlo - 1e-4f * (whi - wlo) - 1e-6f * fabs(wlo), 0.0f);
 }
 
@@ -513,12 +535,13 @@ inline void write_leaf(__global const clip_patch* patch, sample_box box, work_it
        hold a key nearer than any point of the leaf (`nearest`: leaf_nearest's bits; the leaves
        arrive front to back within a tile, so most hidden ones find theirs covered). A leaf with
        none is done without deriving its control points (a third of the teapot's leaves at
-       1024x1024). Without branches (the outcomes are unpredictable). */
+       1024x1024). Without branches (the outcomes are unpredictable). Each is listed as its column
+       and row in the box, a byte each: no integer divisions later (the vector lanes scalarise them). */
     ushort cand[LEAF_SAMPLES];
     int nc = 0;
     for (int k = 0, col = 0, row = 0; k < count; ++k, col = col + 1 < box.ni ? col + 1 : 0, row += !col) {
         int open = zbuffer_depth_bits(zbuf, ZBUF_INDEX((uint)(box.i0 + col), (uint)(box.j0 + row), tiles_x)) >= nearest;
-        cand[nc] = (ushort)k;
+        cand[nc] = (ushort)(col | row << 8);
         nc += open;
     }
     c->occluded += (uint)(count - nc);
@@ -542,6 +565,8 @@ inline void write_leaf(__global const clip_patch* patch, sample_box box, work_it
         Ys[k] = k2 * Y[k] - y0 * Ws[k];
     }
     float3 Xc = centre_partials(Xs), Yc = centre_partials(Ys), Wc = centre_partials(Ws);
+    float Xp[16], Yp[16], Wp[16];  /* for Newton, in the power basis */
+    power_net(Xs, Xp); power_net(Ys, Yp); power_net(Ws, Wp);
     float wlo = W[0];
     for (int k = 1; k < 16; ++k) wlo = fmin(wlo, W[k]);
     /* The world patch's difference nets, for the normals. */
@@ -589,7 +614,7 @@ inline void write_leaf(__global const clip_patch* patch, sample_box box, work_it
     int listed = nc;
     nc = 0;
     for (int q = 0; q < listed; ++q) {
-        int k = cand[q], col = k % box.ni, row = k / box.ni;
+        int k = cand[q], col = k & 0xff, row = k >> 8;
         float a = nu_x * (float)col + nu_y * (float)row, b = nv_x * (float)col + nv_y * (float)row;
         cand[nc] = (ushort)k;
         nc += a >= lo_u && a <= hi_u && b >= lo_v && b <= hi_v;
@@ -605,7 +630,7 @@ inline void write_leaf(__global const clip_patch* patch, sample_box box, work_it
         for (int l = 0; l < 8; ++l)
             K[l] = cand[k0 + min(l, lanes_used - 1)];
         int8 k = vload8(0, K);
-        int8 col = k % box.ni, row = k / box.ni;
+        int8 col = k & 0xff, row = k >> 8;
         uint I[8];
         vstore8(ZBUF_INDEX(convert_uint8(box.i0 + col), convert_uint8(box.j0 + row), tiles_x), 0, I);
         lanes sx = convert_float8(col), sy = convert_float8(row);
@@ -616,7 +641,7 @@ inline void write_leaf(__global const clip_patch* patch, sample_box box, work_it
             a = select((lanes)(0.0f, 0.5f, 0.1f, 0.9f, 0.1f, 0.9f, 0.5f, 0.5f), a, first);
             b = select((lanes)(0.0f, 0.5f, 0.1f, 0.1f, 0.9f, 0.9f, 0.1f, 0.9f), b, first);
         }
-        lane_mask hit = refine8(Xs, Ys, Ws, a, b, sx, sy, k2 * near, &s, &t, &depth, &err);
+        lane_mask hit = refine8(Xp, Yp, Wp, a, b, sx, sy, k2 * near, &s, &t, &depth, &err);
         depth /= k2;
         s = clamp(s, 0.0f, 1.0f);
         t = clamp(t, 0.0f, 1.0f);
@@ -690,7 +715,7 @@ inline void write_leaf(__global const clip_patch* patch, sample_box box, work_it
     }
 #endif
     for (int q = 0; q < nc; ++q) {
-        int k = cand[q], a = k % box.ni, b = k / box.ni;
+        int k = cand[q], a = k & 0xff, b = k >> 8;
         uint i = (uint)(box.i0 + a), j = (uint)(box.j0 + b);
         float sx = (float)i + 0.5f, sy = (float)j + 0.5f;
         c->max_err = fmax(c->max_err, wc > near ? hypot(xc - sx, yc - sy) : INFINITY);
