@@ -143,10 +143,13 @@ def render(scene, options=None):
     cpu = bool(dev.type & cl.device_type.CPU)   # write_tiles shades as it writes: no hit records
     n = width * height
     tiled = _tiled_samples(width, height, devmod.SORT_TILE)   # the z-buffer's samples, whole tiles
-    frame_bytes = (tiled * (8 + (0 if cpu else HIT_RECORD.itemsize))
+    # CPUs: the keys and their written mask in one buffer (kernels/zbuffer.h: ZBUF_MASK); else the
+    # keys and the hit records
+    largest = tiled * 8 + tiled // 8 if cpu else tiled * HIT_RECORD.itemsize
+    frame_bytes = (largest + (0 if cpu else tiled * 8)
                    + n * (16 + 4 + 12 * (len(options.aovs) if options.specialise else 2)))
     limit = min(dev.global_mem_size * MAX_FRAME_BYTES_FRACTION, dev.max_mem_alloc_size * 4)
-    if frame_bytes > limit or tiled * (8 if cpu else HIT_RECORD.itemsize) > dev.max_mem_alloc_size or tiled >= 2**32:
+    if frame_bytes > limit or largest > dev.max_mem_alloc_size or tiled >= 2**32:
         raise RenderError(f"a {width}x{height} image needs {frame_bytes / 2**30:.2f} GiB of frame buffers; "
                           f"{devmod.describe(dev)} allows {limit / 2**30:.2f} GiB")
     atomic64 = _zbuffer_mode(dev, options)
@@ -180,9 +183,11 @@ def render(scene, options=None):
     if len(clip_np):
         events.append(("upload", cl.enqueue_copy(queue, clip_g, clip_np, is_blocking=False)))
     tiled = _tiled_samples(width, height, defines["SORT_TILE"])
-    zbuf_g = devmod.scratch_buffer(ctx, "zbuf", 8 * tiled)
-    images, outputs_g = output_planes(queue, defines, width, height)
     owned = defines["OWNED_TILES"]
+    # OWNED_TILES: the keys, then their written mask, a bit a sample (kernels/zbuffer.h: ZBUF_MASK)
+    mask_run = min(defines["SORT_TILE"], 32)
+    zbuf_g = devmod.scratch_buffer(ctx, "zbuf", 8 * tiled + (4 * (tiled // mask_run) if owned else 0))
+    images, outputs_g = output_planes(queue, defines, width, height)
     zrec_g = None if owned else devmod.scratch_buffer(ctx, "zrec", HIT_RECORD.itemsize * tiled)
     if owned:
         events.append(("clear", clear_frame(queue, programs["shade"], zbuf_g, scene, width, height, outputs_g)))

@@ -42,6 +42,9 @@
 #include "records.h"
 #include "bezier.h"
 #include "zbuffer.h"
+#if OWNED_TILES && SORT_TILE % ZBUF_MASK_RUN
+#error "OWNED_TILES: SORT_TILE must be below 32 or a multiple of it (zbuffer.h: ZBUF_MASK)"
+#endif
 /* Newton, the normals and (write_tiles) shading run on 8 samples at once, a lane each (SIMD even
    where the compiler does not vectorise across work-items). */
 typedef float8 lanes;
@@ -469,6 +472,7 @@ typedef struct {
 typedef struct {
     shading sh;
     frame_outputs o;
+    __global uint* mask;  /* the z-buffer's written mask (zbuffer.h: ZBUF_MASK) */
 } frame_sink;
 typedef const frame_sink* leaf_out;
 #else
@@ -493,7 +497,7 @@ inline void write_sample(__global ulong* zbuf, leaf_out out, uint* n, leaf_count
 {
     ++c->written;
 #if OWNED_TILES
-    ulong old = zbuffer_write_owned(zbuf, sample, depth_bits, payload);
+    ulong old = zbuffer_write_owned(zbuf, out->mask, sample, depth_bits, payload);
     c->covered += old == ZBUF_EMPTY;
     if (zkey(depth_bits, payload) < old) {
         hit_record h = hit_at(it, rect, s, t, nx, ny, nz);
@@ -539,11 +543,31 @@ inline void write_leaf(__global const clip_patch* patch, sample_box box, work_it
        and row in the box, a byte each: no integer divisions later (the vector lanes scalarise them). */
     ushort cand[LEAF_SAMPLES];
     int nc = 0;
+#if OWNED_TILES
+    /* Run by run of a row within one tile (consecutive keys, one mask word): a run none of whose
+       samples is written yet is listed whole, without reading a key. */
+    count = min(box.nj, (int)LEAF_SAMPLES / box.ni) * box.ni;  /* whole rows */
+    for (int row = 0; row * box.ni < count; ++row) {
+        uint j = (uint)(box.j0 + row);
+        for (int col = 0; col < box.ni;) {
+            uint i = (uint)(box.i0 + col), s = ZBUF_INDEX(i, j, tiles_x);
+            int run = min(box.ni - col, (int)(ZBUF_MASK_RUN - i % ZBUF_MASK_RUN));
+            uint bits = out->mask[s / ZBUF_MASK_RUN] >> (s % ZBUF_MASK_RUN);  /* s % ZBUF_MASK_RUN == i % ZBUF_MASK_RUN */
+            bits &= run < 32 ? (1u << run) - 1u : 0xffffffffu;
+            for (int q = 0; q < run; ++q) {
+                cand[nc] = (ushort)((col + q) | row << 8);
+                nc += !bits || !((bits >> q) & 1u) || (uint)(zbuf[s + q] >> 32) >= nearest;
+            }
+            col += run;
+        }
+    }
+#else
     for (int k = 0, col = 0, row = 0; k < count; ++k, col = col + 1 < box.ni ? col + 1 : 0, row += !col) {
         int open = zbuffer_depth_bits(zbuf, ZBUF_INDEX((uint)(box.i0 + col), (uint)(box.j0 + row), tiles_x)) >= nearest;
         cand[nc] = (ushort)(col | row << 8);
         nc += open;
     }
+#endif
     c->occluded += (uint)(count - nc);
     if (!nc) {
 #if !OWNED_TILES
@@ -951,7 +975,7 @@ __kernel void write_tiles(
     __global const uint* tile_end,
     uint cx, uint cy,                    /* this launch's colour */
     uint band,                           /* tiles a work-item takes along its row */
-    __global ulong* zbuf,                /* in/out: the z-buffer, ws * hs keys */
+    __global ulong* zbuf,                /* in/out: the z-buffer, ws * hs keys and their mask (ZBUF_MASK) */
     __global uint* stats,                /* in/out: NSTATS counters */
     uint ws, uint hs,                    /* sample grid */
     float near,
@@ -959,7 +983,7 @@ __kernel void write_tiles(
     SHADING_ARGS,
     OUTPUT_ARGS)                         /* in/out: the frame's pixels (shading.h) */
 {
-    const frame_sink sink = {SHADING_FROM_ARGS(ws, hs), OUTPUTS_FROM_ARGS};
+    const frame_sink sink = {SHADING_FROM_ARGS(ws, hs), OUTPUTS_FROM_ARGS, ZBUF_MASK(zbuf, ws, hs)};
     uint tiles_x = (ws + SORT_TILE - 1u) / SORT_TILE, tiles_y = (hs + SORT_TILE - 1u) / SORT_TILE;
     uint bands = (tiles_x + band - 1u) / band, half_b = (bands - cx + 1u) / 2u, i = get_global_id(0);
     uint b = cx + 2u * (i % half_b), ty = cy + 2u * (i / half_b);

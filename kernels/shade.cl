@@ -60,13 +60,13 @@ __kernel void shade(
     write_pixel(&o, s, (float3)(col.x, col.y, col.z), Z, n, r.patch, u, v);
 }
 
-/* The frame before the leaves are written (CPUs): every key empty (ZBUF_EMPTY) and every pixel
-   the background; a work-item per run of 8 pixels of a row, in vector stores (the keys of a run
-   are consecutive where SORT_TILE is a multiple of 8), non-temporal on x86 CPUs (shading.h:
+/* The frame before the leaves are written (CPUs): every sample not written (the z-buffer's mask,
+   zbuffer.h: ZBUF_MASK; the keys themselves are not touched) and every pixel the background; a
+   work-item per run of 8 pixels of a row, in vector stores, non-temporal on x86 CPUs (shading.h:
    STORE8). Those are weakly ordered: each work-group ends with a store fence (a work-group runs
    on one thread; a fence a row took the clear 1.5x as long). */
 __kernel void clear_frame(
-    __global ulong* zbuf,                    /* out: the z-buffer (zbuffer.h: ZBUF_INDEX) */
+    __global ulong* zbuf,                    /* out: the z-buffer's mask (zbuffer.h: ZBUF_MASK) */
     float4 background,                       /* colour of empty pixels */
     uint width, uint height,
     OUTPUT_ARGS)
@@ -75,16 +75,9 @@ __kernel void clear_frame(
     if (x0 < width && y < height) {
         const frame_outputs o = OUTPUTS_FROM_ARGS;
         uint tiles_x = (width + SORT_TILE - 1u) / SORT_TILE;
-#if SORT_TILE % 8 == 0
-        __global ulong* keys = zbuf + ZBUF_INDEX(x0, y, tiles_x);  /* 64-byte aligned; the padding is never read */
-#if NONTEMPORAL_STORES
-        __builtin_nontemporal_store((ulong8)(ZBUF_EMPTY), (__global ulong8*)keys);
-#else
-        vstore8((ulong8)(ZBUF_EMPTY), 0, keys);
-#endif
-#else
-        for (uint i = x0; i < min(x0 + 8u, width); ++i) zbuf[ZBUF_INDEX(i, y, tiles_x)] = ZBUF_EMPTY;
-#endif
+        for (uint i = x0; i < min(x0 + 8u, width); ++i)  /* the mask words starting in the run */
+            if (i % ZBUF_MASK_RUN == 0u)
+                ZBUF_MASK(zbuf, width, height)[ZBUF_INDEX(i, y, tiles_x) / ZBUF_MASK_RUN] = 0u;
         if (x0 + 8u <= width)
             write_background8(&o, y * width + x0, background.xyz);
         else

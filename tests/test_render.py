@@ -279,6 +279,23 @@ def test_owned_tiles_give_the_identical_image(teapot, monkeypatch):
                 assert x.tobytes() == y.tobytes(), (tile, b)
 
 
+def test_owned_tiles_never_read_keys_left_from_an_earlier_frame(teapot):
+    """write_tiles reads only the keys its frame wrote (kernels/zbuffer.h: ZBUF_MASK; the clear
+    resets the mask, not the keys): with every kept key set to the nearest possible value (0)
+    between two renders, the second frame is the first, bit for bit."""
+    import pyopencl as cl
+    kw = dict(width=160, height=120, aovs=("uv", "normal"))
+    first = _render(teapot, **kw)
+    assert first.stats.defines["OWNED_TILES"] and np.count_nonzero(first.alpha) > 3000
+    ctx, queue = patchcl.device.context_for(patchcl.device.select_device(None))
+    zbuf = patchcl.device.scratch_buffer(ctx, "zbuf", 0)   # the frame's z-buffer, kept for the next
+    cl.enqueue_fill_buffer(queue, zbuf, np.uint8(0), 0, zbuf.size).wait()
+    second = _render(teapot, **kw)
+    for a, b in ((first.color, second.color), (first.z, second.z), (first.normal, second.normal),
+                 (first.patch, second.patch), (first.uv, second.uv)):
+        assert a.tobytes() == b.tobytes()
+
+
 def test_covered_pixels_are_counted_on_the_device(teapot, monkeypatch):
     """RenderStats.covered_pixels (each sample counted where a leaf first writes it: write_tiles'
     plain keys, write_leaves' atom_min and the two-pass z-buffer's 32-bit atomic_min) against the
