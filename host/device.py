@@ -54,8 +54,10 @@ def kernel_dir():
     return Path(str(importlib.resources.files("patchcl.kernels")))
 
 
+@functools.lru_cache(maxsize=None)
 def list_devices():
-    """[(platform index, device index, platform, device)] of every OpenCL device present."""
+    """((platform index, device index, platform, device), ...) of every OpenCL device present,
+    found once per process (enumerating them took 0.1 ms of every render)."""
     try:
         platforms = cl.get_platforms()
     except cl.Error:
@@ -67,7 +69,7 @@ def list_devices():
         except cl.Error:
             continue
         out.extend((p, d, platform, dev) for d, dev in enumerate(devices))
-    return out
+    return tuple(out)
 
 
 def select_device(spec=None):
@@ -169,6 +171,17 @@ def _format(value):
 
 
 def build_options(name, defines):
+    key = (name, tuple(defines.items()))
+    options = _build_options.get(key)
+    if options is None:
+        options = _build_options[key] = _make_build_options(name, defines)
+    return options
+
+
+_build_options = {}   # (program, defines) -> its build options, formatted once rather than every frame
+
+
+def _make_build_options(name, defines):
     std = ["-cl-std=CL3.0"] if "ZBUF_RELAXED_LOAD" in PROGRAM_DEFINES[name] and defines["ZBUF_RELAXED_LOAD"] else []
     return [f"-D{k}={_format(defines[k])}" for k in PROGRAM_DEFINES[name]] + std + ["-I", str(kernel_dir())]
 
@@ -270,7 +283,7 @@ def kernel_defines(scene, options, atomic64, cpu=False, relaxed=False, clwb=Fals
     (has_relaxed_loads); clwb: build with the CLWB feature (adds_clwb)."""
     kinds = [light.kind for light in scene.lights]
     n_lit = kinds.count("distant") + kinds.count("point")
-    used = set(int(m) for m in np.unique(scene.patch_material)) if len(scene.patch_material) else set()
+    used = set(np.asarray(scene.patch_material).tolist())
     every = not options.specialise
     power = 0 if every else specular_power(scene.materials[m] for m in used)
     return {

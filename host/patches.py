@@ -86,6 +86,15 @@ def make_pieces(patches, view, samples_per_axis=1):
     ws, hs = view.width * samples_per_axis, view.height * samples_per_axis
     limit = max(PIECE_RATIO, 2.0 * max(ws, hs))
     near = view.near
+    # The usual case first, in a few array operations (the loop below took 0.8 ms of each frame):
+    # every control point in front of the near plane and every net's box on screen and resolved.
+    xyw = clip_xyw(ctrl, view, samples_per_axis)
+    wmin = xyw[..., 2].min(1) if len(ctrl) else None
+    if len(ctrl) and wmin.min() > near:
+        xy = xyw[..., :2] / xyw[..., 2:]
+        if ((xy.max(1) >= 0.0).all() and (xy.min(1) <= (ws, hs)).all()
+                and (np.abs(xyw[..., :2]).max((1, 2)) / wmin <= limit).all()):
+            return Pieces(ctrl, patch, rect, 0, 0, xyw)
     done, culled, level = [], 0, 0
     while len(ctrl):
         xyw = clip_xyw(ctrl, view, samples_per_axis)

@@ -103,8 +103,9 @@ def read_outputs(queue, result, buffers):
     zero_copy = _host_unified(queue.device)
     events, maps = [], []
     for name, a in result.items():
-        if zero_copy:
-            mapped, ev = cl.enqueue_map_buffer(queue, buffers[name], cl.map_flags.READ, 0, a.shape, a.dtype)
+        if zero_copy:   # not blocking: one wait for all the maps (each blocking map was a round trip)
+            mapped, ev = cl.enqueue_map_buffer(queue, buffers[name], cl.map_flags.READ, 0, a.shape, a.dtype,
+                                               is_blocking=False)
             maps.append(mapped)
         else:
             ev = cl.enqueue_copy(queue, a, buffers[name], is_blocking=False)

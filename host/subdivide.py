@@ -2,15 +2,16 @@
 
 The worklist lives in one pool buffer inside the memory budget. Live items form a stack of
 segments, one per level in flight. The host pops the top segment and processes a chunk of at most
-K items from its end; bound_split takes each item two levels down (the item, then its halves), so
-its children (at most 4K, two levels down) go on top, and the children are processed before the
-rest of their level (depth first over chunks). The chunk's place stays a hole below them until the
-pool would overflow; then every segment moves down over the holes (compaction). Compacted, each
-segment below the top holds at most 3K items (the roots excepted), the top at most 4K plus its
-chunk's 4K children, and there are at most max_level + 1 segments (every other level of
-0..2 max_level), so with K = (capacity - roots) / (3 max_level + 11) the pool never runs out,
-whatever the image size, and no work is ever dropped. Three counters (children appended, leaves
-listed, halves classified) are read per chunk; arguments that stay for the frame are set once.
+K items from its end; bound_split takes each item three levels down (the item, its halves and
+theirs), so its children (at most 8K, three levels down) go on top, and the children are processed
+before the rest of their level (depth first over chunks). The chunk's place stays a hole below them
+until the pool would overflow; then every segment moves down over the holes (compaction).
+Compacted, each segment below the top holds at most 7K items (the roots excepted), the top at most
+8K plus its chunk's 8K children, and there are at most 2 max_level // 3 + 1 segments (every third
+level of 0..2 max_level), so with K = (capacity - roots) / (7 (2 max_level // 3 + 1) + 16) the pool
+never runs out, whatever the image size, and no work is ever dropped. Four counters (children
+appended, leaves listed, halves and quarters classified) are read per chunk; arguments that stay
+for the frame are set once.
 
 Leaves go to a list of LEAF_LIST_CHUNKS * K items. When the next chunk could overflow it, and at the
 end, the device buckets the list by screen tile and orders each tile's leaves by their least
@@ -22,6 +23,7 @@ leaves, each followed by commit.
 """
 from dataclasses import dataclass, field
 import math
+import struct
 import sys
 import time
 
@@ -34,7 +36,8 @@ from .records import EXTRA_STATS, LEAF_RECORD, LEAF_SLOT, STAT_NAMES, WORK_ITEM
 PROGRESS_SECONDS = 0.5  # --progress prints at most this often
 MIN_BUDGET_ITEMS = 4096  # the smallest pool worth launching kernels for
 POOL_MEMORY_FRACTION = 0.4  # of the device's global memory at most (the frame buffers take up to 0.5)
-LEAF_LIST_CHUNKS = 4  # the leaf list holds this many chunks' worth of leaves between sorts
+LEAF_LIST_CHUNKS = 8  # the leaf list holds this many chunks' worth of leaves between sorts (a chunk
+                      # lists at most 4 leaves an item)
 LEAF_CHUNK = 8192  # write_leaves takes at most this many leaves a launch (their slots: 76 MB at t = 16)
 BUCKET_GROUP = 256  # bucket_count, bucket_scatter, bucket_sort: the grid in multiples of this (the runtime
                     # picks the work-group size)
@@ -128,7 +131,7 @@ def chunk_item_bytes(slots_per_item):
 
 def schedule_depth(max_level):
     """Pool items per chunk item the schedule keeps room for (the module's docstring)."""
-    return 3 * max_level + 11
+    return 7 * (2 * max_level // 3 + 1) + 16
 
 
 def schedule(budget_bytes, max_alloc, n_patches, max_level, slots_per_item=1):
@@ -208,9 +211,9 @@ def subdivide(queue, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf_g,
     tile_start_g = scratch_buffer(ctx, "tile_start", 4 * n_tiles)
     tile_end_g = scratch_buffer(ctx, "tile_end", 4 * n_tiles)
     cl.enqueue_fill_buffer(queue, tile_count_g, np.uint32(0), 0, 4 * n_tiles)
-    # children appended so far, leaves listed, halves classified (bound_split.cl)
-    appended_g = cl.Buffer(ctx, mf.READ_WRITE, 12)
-    cl.enqueue_fill_buffer(queue, appended_g, np.uint32(0), 0, 12)
+    # children appended so far, leaves listed, halves and quarters classified (bound_split.cl)
+    appended_g = cl.Buffer(ctx, mf.READ_WRITE, 16)
+    cl.enqueue_fill_buffer(queue, appended_g, np.uint32(0), 0, 16)
     leaf_cap = LEAF_LIST_CHUNKS * max_chunk
     leaves_g = scratch_buffer(ctx, "leaves", leaf_cap * LEAF_RECORD.itemsize)
     keys_g = scratch_buffer(ctx, "leaf_keys", leaf_cap * 8)
@@ -235,8 +238,8 @@ def subdivide(queue, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf_g,
         payload_min = None if programs["atomic64"] else programs["sample"].payload_min
     wg = options.work_group_size
     item = WORK_ITEM.itemsize
-    counters = np.zeros(3, dtype=np.uint32)
-    appended = listed = halves = 0
+    counters = np.zeros(4, dtype=np.uint32)
+    appended = listed = halves = quarters = 0
     u32 = np.uint32
     # Arguments that stay for the frame are set once (clSetKernelArg costs about 12 us on PoCL).
     bound_split.set_args(clip_g, pool_g, u32(0), u32(0), u32(0), appended_g, u32(0), u32(capacity),
@@ -314,13 +317,13 @@ def subdivide(queue, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf_g,
     while segments:
         off, n, level = segments.pop()
         k = min(n, max_chunk)
-        if off + n + 4 * k > capacity:
+        if off + n + 8 * k > capacity:
             off = compact((off, n, level))
         top = off + n
-        if top + 4 * k > capacity:
+        if top + 8 * k > capacity:
             raise RuntimeError(f"internal error: the chunk schedule overran the pool at level {level}")
         first = top - k
-        if listed + 2 * k > leaf_cap:
+        if listed + 4 * k > leaf_cap:
             write_listed(listed)
             listed = 0
         gsize = _round_up(k, wg)
@@ -331,15 +334,17 @@ def subdivide(queue, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf_g,
             set_leaf_args()
         cl.enqueue_copy(queue, counters, appended_g)  # blocking: the one read per chunk
         children = (int(counters[0]) - appended) % 2**32
-        inner = (int(counters[2]) - halves) % 2**32
-        appended, listed, halves = int(counters[0]), int(counters[1]), int(counters[2])
+        second = (int(counters[2]) - halves) % 2**32
+        third = (int(counters[3]) - quarters) % 2**32
+        appended, listed, halves, quarters = (int(c) for c in counters)
         if top + children > capacity:
             raise RuntimeError(f"internal error: the pool overflowed at level {level}")
 
-        while len(stats.items_per_level) <= level + 1:
+        while len(stats.items_per_level) <= level + 2:
             stats.items_per_level.append(0)
         stats.items_per_level[level] += k
-        stats.items_per_level[level + 1] += inner
+        stats.items_per_level[level + 1] += second
+        stats.items_per_level[level + 2] += third
         stats.chunks += 1
         if sum(stats.items_per_level) > max_items:
             raise RenderError(f"subdivision stopped after {max_items} subpatches (max_subpatches_per_sample "
@@ -358,10 +363,10 @@ def subdivide(queue, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf_g,
         if n > k:
             segments.append((off, n - k, level))
         if children:
-            segments.append((top, children, level + 2))
+            segments.append((top, children, level + 3))
 
     while stats.items_per_level and not stats.items_per_level[-1]:
-        stats.items_per_level.pop()   # a last level of halves that held none
+        stats.items_per_level.pop()   # last levels of halves or quarters that held none
     if listed:
         write_listed(listed)
     # The counters are read without waiting: the caller enqueues shading first (collect_counts).
@@ -376,12 +381,12 @@ def collect_counts(stats):
     if stats._counts_event is None:
         return stats
     stats._counts_event.wait()
-    counts, stats._counts_event = stats._counts, None
-    stats.counts = dict(zip(STAT_NAMES, (int(c) for c in counts)))
+    counts, stats._counts_event = stats._counts.tolist(), None   # Python ints: no numpy per counter
+    stats.counts = dict(zip(STAT_NAMES, counts))
     extra = dict(zip(EXTRA_STATS, counts[len(STAT_NAMES):]))
-    stats.samples_written = int(extra["samples_written"])
-    stats.samples_rejected = int(extra["samples_rejected"])
-    stats.samples_occluded = int(extra["samples_occluded"])
-    stats.covered = int(extra["samples_covered"])
-    stats.max_error_samples = float(extra["max_error_bits"].view(np.float32))
+    stats.samples_written = extra["samples_written"]
+    stats.samples_rejected = extra["samples_rejected"]
+    stats.samples_occluded = extra["samples_occluded"]
+    stats.covered = extra["samples_covered"]
+    stats.max_error_samples = struct.unpack("=f", struct.pack("=I", extra["max_error_bits"]))[0]
     return stats

@@ -1,6 +1,7 @@
 /* Catmull's subdivision step (thesis chapters 2-4). bound_split, one pass over a chunk of the
-   worklist, two levels deep: bound each subpatch, then cull it, append it to the leaf list (a
-   leaf), or split it in two and take the halves the same way, appending their halves to the pool.
+   worklist, three levels deep: bound each subpatch, then cull it, append it to the leaf list (a
+   leaf), or split it in two and take the halves the same way, and theirs, appending the last
+   halves to the pool.
    Then the leaf list is bucketed by screen tile, front to back in each (leaf_key, bucket_*), and
    each leaf writes its samples into the z-buffer, skipping those outside its net's slabs or
    already behind a nearer key:
@@ -798,20 +799,22 @@ inline int step(__global const clip_patch* patches, work_item it, uint ws, uint 
     return cls;
 }
 
-/* Two levels of subdivision per launch: each work-item classifies its item and, if it splits, both
-   halves at once, so that a frame takes half as many launches and host round trips (about 0.3 ms
-   each on PoCL); the host counts the halves' level from appended[2]. */
+/* Three levels of subdivision per launch: each work-item classifies its item and, if it splits,
+   both halves, and the halves of those, so that a frame takes a third as many launches and host
+   round trips (about 0.3 ms each on PoCL; at 1024x1024 5 chunks, against 7 with two levels and 13
+   with one); the host counts the halves' and the quarters' levels from appended[2] and [3]. */
 __kernel void bound_split(
     __global const clip_patch* patches,  /* in: every patch, raster-homogeneous */
     __global work_item* pool,            /* in: items [first, first + count); out: children from top */
     uint first, uint count,
     uint top,                            /* first free pool index: children are appended from here */
     __global uint* appended,             /* in/out: [0] pool items appended so far in the frame (a
-                                            running count); [1] items in the leaf list; [2] halves
-                                            classified in the launch's second level (a running count) */
+                                            running count); [1] items in the leaf list; [2], [3] halves
+                                            and quarters classified in the launch's second and third
+                                            levels (running counts) */
     uint appended0,                      /* appended[0] before this launch */
     uint capacity,                       /* pool size in items (the host keeps the leaf list from
-                                            overflowing: it holds at least 2 count more) */
+                                            overflowing: it holds at least 4 count more) */
     __global leaf_record* leaves,        /* out: the leaf list, appended at appended[1] */
     __global ulong* leaf_keys,           /* out: each leaf's leaf_key */
     __global uint* stats,                /* in/out: NSTATS counters */
@@ -823,24 +826,27 @@ __kernel void bound_split(
        PoCL at 1024x1024 (the 2 cores contending for the counters' cache lines). The frame is the same
        whatever order the children and leaves are appended in. */
     __local uint lstats[NCLASSES];
-    __local uint lchildren, lleaves, lhalves, lbase, lleaf_base;
+    __local uint lchildren, lleaves, lhalves, lquarters, lbase, lleaf_base;
     uint lid = get_local_id(0), i = get_global_id(0);
     if (lid == 0) {
         for (int k = 0; k < NCLASSES; ++k) lstats[k] = 0u;
-        lchildren = lleaves = lhalves = 0u;
+        lchildren = lleaves = lhalves = lquarters = 0u;
     }
     barrier(CLK_LOCAL_MEM_FENCE);
 
-    work_item halves[2], kids[4];
-    leaf_record leaf[2];
-    ulong key[2];
-    int nh = 0, nc = 0, nl = 0;
+    work_item halves[2], quarters[4], kids[8];
+    leaf_record leaf[4];  /* at most 4 of the 7 subpatches classified are leaves */
+    ulong key[4];
+    int nh = 0, nq = 0, nc = 0, nl = 0;
     uint my_child = 0u, my_leaf = 0u;
     if (i < count) {
         step(patches, pool[first + i], ws, hs, near, lstats, halves, &nh, leaf, key, &nl);
         for (int h = 0; h < nh; ++h)
-            step(patches, halves[h], ws, hs, near, lstats, kids, &nc, leaf, key, &nl);
+            step(patches, halves[h], ws, hs, near, lstats, quarters, &nq, leaf, key, &nl);
+        for (int q = 0; q < nq; ++q)
+            step(patches, quarters[q], ws, hs, near, lstats, kids, &nc, leaf, key, &nl);
         if (nh) atomic_add(&lhalves, (uint)nh);
+        if (nq) atomic_add(&lquarters, (uint)nq);
         if (nc) my_child = atomic_add(&lchildren, (uint)nc);
         if (nl) my_leaf = atomic_add(&lleaves, (uint)nl);
     }
@@ -853,6 +859,7 @@ __kernel void bound_split(
         }
         lleaf_base = lleaves ? atomic_add(appended + 1, lleaves) : 0u;
         if (lhalves) atomic_add(appended + 2, lhalves);
+        if (lquarters) atomic_add(appended + 3, lquarters);
         for (int k = 0; k < NCLASSES; ++k)
             if (lstats[k]) atomic_add(stats + k, lstats[k]);
     }
