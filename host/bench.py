@@ -172,12 +172,12 @@ def _iqr(xs):
 
 
 def frame_buffer_bytes(width, height, defines):
-    """Device frame buffers of one render: 8 B z-buffer key (+ 32 B hit record where the shading is
-    deferred: not OWNED_TILES) + 12 B colour + 4 B alpha + 4 B depth per sample, + 12 B per AOV
-    written (normal; patch and uv)."""
-    per = (8 + (0 if defines.get("OWNED_TILES") else HIT_RECORD.itemsize) + 12 + 4 + 4
+    """Device frame buffers of one render: 8 B z-buffer key (+ its written-mask bit where write_tiles
+    owns the tiles, OWNED_TILES, else a 32 B hit record for the deferred shading) + 12 B colour +
+    4 B alpha + 4 B depth per sample, + 12 B per AOV written (normal; patch and uv)."""
+    per = (8 + (0.125 if defines.get("OWNED_TILES") else HIT_RECORD.itemsize) + 12 + 4 + 4
            + 12 * (bool(defines.get("AOV_NORMAL")) + bool(defines.get("AOV_UV"))))
-    return width * height * per
+    return int(width * height * per)
 
 
 def summarise(stats_list):

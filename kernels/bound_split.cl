@@ -996,20 +996,20 @@ __kernel void write_tiles(
     uint b = cx + 2u * (i % half_b), ty = cy + 2u * (i / half_b);
     if (ty >= tiles_y) return;
     leaf_counts c = {0u, 0u, 0u, 0u, 0.0f};
-    /* The band's leaves are consecutive in tile_keys; each leaf's record is loaded a leaf ahead, so
-       that its cache miss (the list is in the order bound_split appended it) overlaps the leaf
-       before (the miss had been half of this loop's own time). */
+    /* The band's leaves are consecutive in tile_keys. The list is in the order bound_split appended
+       it, so each leaf's record is a cache miss (half of this loop's own time): on x86 it is
+       prefetched two leaves ahead. */
     uint k = tile_start[ty * tiles_x + b * band], end = tile_end[ty * tiles_x + min((b + 1u) * band, tiles_x) - 1u];
-    ulong key = k < end ? tile_keys[k] : 0UL;
-    leaf_record next = leaves[k < end ? (uint)key : 0u];
     for (; k < end; ++k) {
-        leaf_record r = next;
-        uint nearest = (uint)(key >> 32);
-        if (k + 1u < end) {
-            key = tile_keys[k + 1u];
-            next = leaves[(uint)key];
+#if NONTEMPORAL_STORES  /* clang on x86 (shading.h) */
+        if (k + 2u < end) {
+            __global const leaf_record* ahead = leaves + (uint)tile_keys[k + 2u];
+            __builtin_prefetch(ahead);
+            __builtin_prefetch((__global const char*)(ahead + 1) - 1);
         }
-        write_listed(patches, r, nearest, world, ws, near, zbuf, &sink, &c);
+#endif
+        ulong key = tile_keys[k];
+        write_listed(patches, leaves[(uint)key], (uint)(key >> 32), world, ws, near, zbuf, &sink, &c);
     }
     __global uint* counters = stats;
     ADD_LEAF_STATS(c);
