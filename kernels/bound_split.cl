@@ -514,6 +514,34 @@ inline void write_sample(__global ulong* zbuf, leaf_out out, uint* n, leaf_count
 }
 
 #if OWNED_TILES
+/* On x86, the key and output lines a leaf's box covers, prefetched for writing once it is known to
+   write some: the clear's non-temporal stores leave no output line in the caches, the keys of the
+   last frame are not in them either, and each leaf's first stores to a line had waited on it. */
+inline void prefetch_outputs(const frame_outputs* o, __global ulong* zbuf, sample_box box, uint ws)
+{
+#if NONTEMPORAL_STORES  /* clang on x86 (shading.h) */
+    uint tiles_x = (ws + SORT_TILE - 1u) / SORT_TILE;
+    for (int row = 0; row < box.nj; ++row) {
+        uint j = (uint)(box.j0 + row), s0 = j * ws + (uint)box.i0, s1 = s0 + (uint)box.ni - 1u;
+        for (int col = 0; col < box.ni + 7; col += 8)  /* the keys (each run of 8 in one line or two) */
+            __builtin_prefetch(zbuf + ZBUF_INDEX((uint)(box.i0 + min(col, box.ni - 1)), j, tiles_x), 1);
+        for (uint s = s0 & ~15u; s <= s1; s += 16u) {  /* 16 floats a 64-byte line */
+            __builtin_prefetch(o->alpha + s, 1);
+            __builtin_prefetch(o->depth + s, 1);
+        }
+        for (uint f = 3u * s0 & ~15u; f <= 3u * s1 + 2u; f += 16u) {
+            __builtin_prefetch(o->color + f, 1);
+#if AOV_NORMAL
+            __builtin_prefetch(o->normal + f, 1);
+#endif
+#if AOV_UV
+            __builtin_prefetch(o->patch_uv + f, 1);
+#endif
+        }
+    }
+#endif
+}
+
 /* The world patch's control points, eye at the origin, as float3. */
 inline void world_points(__global const world_patch* p, float3 c[16])
 {
@@ -576,6 +604,9 @@ inline void write_leaf(__global const clip_patch* patch, sample_box box, work_it
 #endif
         return;
     }
+#if OWNED_TILES
+    prefetch_outputs(&out->o, zbuf, box, ws);
+#endif
     float X[16], Y[16], W[16];
     subpatch(patch, it.u0, lu, it.v0, lv, X, Y, W);
 #if REFINE
