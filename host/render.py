@@ -175,33 +175,43 @@ def render(scene, options=None):
     build_ms = 1e3 * (time.perf_counter() - t_build)
 
     t0 = time.perf_counter()
-    clip_np = to_clip(pieces.ctrl, view, xyw=pieces.xyw)
-    world_np = to_world(pieces.ctrl, view)
-    mf = cl.mem_flags
-    events = []
-    clip_g = cl.Buffer(ctx, mf.READ_ONLY, max(1, clip_np.nbytes))
-    if len(clip_np):
-        events.append(("upload", cl.enqueue_copy(queue, clip_g, clip_np, is_blocking=False)))
-    tiled = _tiled_samples(width, height, defines["SORT_TILE"])
-    owned = defines["OWNED_TILES"]
-    # OWNED_TILES: the keys, then their written mask, a bit a sample (kernels/zbuffer.h: ZBUF_MASK)
-    mask_run = min(defines["SORT_TILE"], 32)
-    zbuf_g = devmod.scratch_buffer(ctx, "zbuf", 8 * tiled + (4 * (tiled // mask_run) if owned else 0))
-    images, outputs_g = output_planes(queue, defines, width, height)
-    zrec_g = None if owned else devmod.scratch_buffer(ctx, "zrec", HIT_RECORD.itemsize * tiled)
-    if owned:
-        events.append(("clear", clear_frame(queue, programs["shade"], zbuf_g, scene, width, height, outputs_g)))
-    else:
-        events.append(("clear", cl.enqueue_fill_buffer(queue, zbuf_g, np.uint8(0xFF), 0, 8 * tiled)))
+    # The queue is held until the first launch is enqueued (subdivide calls start): on 2 cores this
+    # thread gets no core while PoCL's two threads run a kernel, so the clear, enqueued early, had
+    # kept it from enqueueing the rest until the clear was done.
+    gate = cl.UserEvent(ctx)
 
-    world_g = cl.Buffer(ctx, mf.READ_ONLY, max(1, world_np.nbytes))
-    if len(world_np):
-        events.append(("upload", cl.enqueue_copy(queue, world_g, world_np, is_blocking=False)))
-    shading = shading_args(ctx, scene, pieces, view)
+    def start():
+        if gate.command_execution_status != cl.command_execution_status.COMPLETE:
+            gate.set_status(cl.command_execution_status.COMPLETE)
+
     try:
+        cl.enqueue_barrier(queue, wait_for=[gate])
+        clip_np = to_clip(pieces.ctrl, view, xyw=pieces.xyw)
+        world_np = to_world(pieces.ctrl, view)
+        mf = cl.mem_flags
+        events = []
+        clip_g = cl.Buffer(ctx, mf.READ_ONLY, max(1, clip_np.nbytes))
+        if len(clip_np):
+            events.append(("upload", cl.enqueue_copy(queue, clip_g, clip_np, is_blocking=False)))
+        tiled = _tiled_samples(width, height, defines["SORT_TILE"])
+        owned = defines["OWNED_TILES"]
+        # OWNED_TILES: the keys, then their written mask, a bit a sample (kernels/zbuffer.h: ZBUF_MASK)
+        mask_run = min(defines["SORT_TILE"], 32)
+        zbuf_g = devmod.scratch_buffer(ctx, "zbuf", 8 * tiled + (4 * (tiled // mask_run) if owned else 0))
+        images, outputs_g = output_planes(queue, defines, width, height)
+        zrec_g = None if owned else devmod.scratch_buffer(ctx, "zrec", HIT_RECORD.itemsize * tiled)
+        if owned:   # enqueued by subdivide, behind the first launch
+            clear = lambda: clear_frame(queue, programs["shade"], zbuf_g, scene, width, height, outputs_g)
+        else:
+            clear = lambda: cl.enqueue_fill_buffer(queue, zbuf_g, np.uint8(0xFF), 0, 8 * tiled)
+        world_g = cl.Buffer(ctx, mf.READ_ONLY, max(1, world_np.nbytes))
+        if len(world_np):
+            events.append(("upload", cl.enqueue_copy(queue, world_g, world_np, is_blocking=False)))
+        shading = shading_args(ctx, scene, pieces, view)
         sub = subdivide(queue, programs, clip_g, world_g, len(clip_np), width, height, view.near,
-                        zbuf_g, zrec_g, shading + tuple(outputs_g.values()), options)
+                        zbuf_g, zrec_g, shading + tuple(outputs_g.values()), options, clear, start)
     except BaseException:
+        start()
         queue.finish()   # the clear writes into the result arrays (zero-copy): not freed under it
         raise
     if not owned:

@@ -160,11 +160,15 @@ def compaction(segments):
     return moved, moves
 
 
-def subdivide(queue, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf_g, zrec_g, frame_args, options):
+def subdivide(queue, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf_g, zrec_g, frame_args, options,
+              clear, start):
     """Run Catmull subdivision of every patch into the z-buffer (zbuf_g: ws*hs keys, zrec_g: hit
     records for commit, None where write_tiles shades as it writes); clip_g and world_g: the patches
     raster-homogeneous and in world axes (for the normals); frame_args: write_tiles' SHADING_ARGS and
-    OUTPUT_ARGS (kernels/shading.h).
+    OUTPUT_ARGS (kernels/shading.h); clear(): enqueues the frame's clear and returns its event (behind
+    the first launch, which reads neither the z-buffer nor the outputs); start(): lets the queue,
+    held by the caller, run (once the first launch, the clear and the first counter read are
+    enqueued, so that they run back to back).
 
     Returns SubdivisionStats. Raises BudgetError if the budget holds less than the work needs."""
     ctx = queue.context
@@ -195,6 +199,8 @@ def subdivide(queue, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf_g,
     stats.pool_capacity = capacity
     stats.counts = dict.fromkeys(STAT_NAMES, 0)
     if n_patches == 0:
+        stats.events.append(("clear", clear()))
+        start()
         return stats
 
     mf = cl.mem_flags
@@ -223,8 +229,8 @@ def subdivide(queue, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf_g,
     stats_g = cl.Buffer(ctx, mf.READ_WRITE, 4 * n_stats)
     cl.enqueue_fill_buffer(queue, stats_g, np.uint32(0), 0, 4 * n_stats)
 
-    roots = root_items(n_patches, stats.root_level)
-    stats.events.append(("upload", cl.enqueue_copy(queue, pool_g, roots)))
+    roots = root_items(n_patches, stats.root_level)   # kept alive until the first counter read
+    stats.events.append(("upload", cl.enqueue_copy(queue, pool_g, roots, is_blocking=False)))
 
     bound_split = programs["bound_split"].bound_split
     bucket_count, bucket_scan, bucket_scatter, bucket_sort = (
@@ -246,7 +252,7 @@ def subdivide(queue, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf_g,
                          leaves_g, keys_g, stats_g, u32(ws), u32(hs), np.float32(near))
 
     def set_leaf_args():
-        """The leaf kernels' arguments for the frame: set while the first chunk runs."""
+        """The leaf kernels' arguments for the frame."""
         bucket_count.set_args(keys_g, u32(0), tile_count_g, rank_g)
         bucket_scan.set_args(tile_count_g, u32(n_tiles), tile_start_g, tile_end_g)
         bucket_scatter.set_args(keys_g, u32(0), tile_start_g, rank_g, tile_keys_g)
@@ -309,6 +315,7 @@ def subdivide(queue, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf_g,
         segments[:] = moved[:-1]
         return moved[-1][0]
 
+    set_leaf_args()
     next_report = time.monotonic()
     # (offset, count, level); the last one ends at the pool top. A chunk's children go on top of it
     # and the chunk's place stays a hole below them until the pool would overflow; then every
@@ -331,8 +338,10 @@ def subdivide(queue, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf_g,
             bound_split.set_arg(arg, u32(value))
         stats.events.append(("bound_split", cl.enqueue_nd_range_kernel(queue, bound_split, (gsize,), (wg,))))
         if not stats.chunks:
-            set_leaf_args()
-        cl.enqueue_copy(queue, counters, appended_g)  # blocking: the one read per chunk
+            stats.events.append(("clear", clear()))
+        read = cl.enqueue_copy(queue, counters, appended_g, is_blocking=False)  # the one read per chunk
+        start()
+        read.wait()
         children = (int(counters[0]) - appended) % 2**32
         second = (int(counters[2]) - halves) % 2**32
         third = (int(counters[3]) - quarters) % 2**32
