@@ -296,6 +296,28 @@ def test_owned_tiles_never_read_keys_left_from_an_earlier_frame(teapot):
         assert a.tobytes() == b.tobytes()
 
 
+def test_a_failed_render_leaves_the_queue_running():
+    """render() holds the queue behind a user event until its first launch is enqueued; a render
+    that fails before then (here a budget too small) must let it go, or the next render on the
+    device would wait forever. In a fresh process, with a deadline."""
+    import subprocess
+    import sys
+    script = "\n".join([
+        "import numpy as np, patchcl",
+        "from patchcl.subdivide import BudgetError",
+        f"scene = patchcl.load_scene({str(patchcl.__file__)!r}.rsplit('/', 2)[0] + '/scenes/teapot.json')",
+        "good = patchcl.render(scene, patchcl.RenderOptions(width=64, height=48))",
+        "try:",
+        "    patchcl.render(scene, patchcl.RenderOptions(width=64, height=48, budget_mib=0.001))",
+        "except BudgetError:",
+        "    pass",
+        "again = patchcl.render(scene, patchcl.RenderOptions(width=64, height=48))",
+        "assert again.color.tobytes() == good.color.tobytes()",
+        "print('ok')"])
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0 and out.stdout.strip().endswith("ok"), out.stderr[-2000:]
+
+
 def test_covered_pixels_are_counted_on_the_device(teapot, monkeypatch):
     """RenderStats.covered_pixels (each sample counted where a leaf first writes it: write_tiles'
     plain keys, write_leaves' atom_min and the two-pass z-buffer's 32-bit atomic_min) against the
