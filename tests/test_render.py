@@ -14,7 +14,7 @@ import pytest
 
 import patchcl
 from patchcl import reference, truth
-from conftest import flat_patch, make_scene
+from conftest import TEAPOT, flat_patch, make_scene
 
 
 def _render(scene, **kw):
@@ -305,7 +305,7 @@ def test_a_failed_render_leaves_the_queue_running():
     script = "\n".join([
         "import numpy as np, patchcl",
         "from patchcl.subdivide import BudgetError",
-        f"scene = patchcl.load_scene({str(patchcl.__file__)!r}.rsplit('/', 2)[0] + '/scenes/teapot.json')",
+        f"scene = patchcl.load_scene({str(TEAPOT)!r})",
         "good = patchcl.render(scene, patchcl.RenderOptions(width=64, height=48))",
         "try:",
         "    patchcl.render(scene, patchcl.RenderOptions(width=64, height=48, budget_mib=0.001))",
