@@ -234,8 +234,23 @@ def launch(queue, kernel, global_size, local_size, *args):
     """Enqueue kernel(*args) on global_size x local_size work-items; returns its event. The same
     as pyopencl's kernel(queue, ...) call, which costs about 0.25 ms of host time per launch on
     PoCL (against 0.02 ms here): at 512x512 that was a sixth of the frame."""
-    kernel.set_args(*args)
+    set_args(kernel, *args)
     return cl.enqueue_nd_range_kernel(queue, kernel, global_size, local_size)
+
+
+_typed = {}   # id(kernel) -> the kernel, whose scalar argument types are declared (set_args)
+
+
+def set_args(kernel, *args):
+    """kernel.set_args(*args), with the kernel's scalar argument types declared at its first call,
+    from the numpy scalars given (buffers and numpy arrays stay untyped): pyopencl then packs the
+    scalars itself, 1.5 us for bound_split's 14 arguments against 110 us through its generic path
+    (about 12 us a scalar on PoCL; some 0.7 ms of every frame). Each kernel must get the same
+    scalar types at the same places every call."""
+    if id(kernel) not in _typed:
+        kernel.set_scalar_arg_dtypes([a.dtype if isinstance(a, np.generic) else None for a in args])
+        _typed[id(kernel)] = kernel   # kept alive: no other kernel can take its id
+    kernel.set_args(*args)
 
 
 KEEP_BUFFER_BYTES = 2**30  # render() frees the kept buffers when they exceed this in all

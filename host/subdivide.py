@@ -30,7 +30,7 @@ import time
 import numpy as np
 import pyopencl as cl
 
-from .device import leaf_samples, scratch_buffer
+from .device import leaf_samples, scratch_buffer, set_args
 from .records import EXTRA_STATS, LEAF_RECORD, LEAF_SLOT, STAT_NAMES, WORK_ITEM
 
 PROGRESS_SECONDS = 0.5  # --progress prints at most this often
@@ -247,25 +247,38 @@ def subdivide(queue, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf_g,
     counters = np.zeros(4, dtype=np.uint32)
     appended = listed = halves = quarters = 0
     u32 = np.uint32
-    # Arguments that stay for the frame are set once (clSetKernelArg costs about 12 us on PoCL).
-    bound_split.set_args(clip_g, pool_g, u32(0), u32(0), u32(0), appended_g, u32(0), u32(capacity),
-                         leaves_g, keys_g, stats_g, u32(ws), u32(hs), np.float32(near))
+    # Each kernel's arguments for the frame, kept here: a change sets them all again, in one typed
+    # call (device.set_args).
+    args = {}
+
+    def bind(kernel, *values):
+        args[kernel] = list(values)
+        set_args(kernel, *values)
+
+    def rebind(kernel, changes):
+        """changes: {argument index: new value}."""
+        for i, v in changes.items():
+            args[kernel][i] = v
+        set_args(kernel, *args[kernel])
+
+    bind(bound_split, clip_g, pool_g, u32(0), u32(0), u32(0), appended_g, u32(0), u32(capacity),
+         leaves_g, keys_g, stats_g, u32(ws), u32(hs), np.float32(near))
 
     def set_leaf_args():
         """The leaf kernels' arguments for the frame."""
-        bucket_count.set_args(keys_g, u32(0), tile_count_g, rank_g)
-        bucket_scan.set_args(tile_count_g, u32(n_tiles), tile_start_g, tile_end_g)
-        bucket_scatter.set_args(keys_g, u32(0), tile_start_g, rank_g, tile_keys_g)
-        bucket_sort.set_args(tile_keys_g, tile_start_g, tile_end_g, u32(n_tiles))
+        bind(bucket_count, keys_g, u32(0), tile_count_g, rank_g)
+        bind(bucket_scan, tile_count_g, u32(n_tiles), tile_start_g, tile_end_g)
+        bind(bucket_scatter, keys_g, u32(0), tile_start_g, rank_g, tile_keys_g)
+        bind(bucket_sort, tile_keys_g, tile_start_g, tile_end_g, u32(n_tiles))
         if owned:
-            write_tiles.set_args(clip_g, leaves_g, tile_keys_g, tile_start_g, tile_end_g, u32(0), u32(0), u32(band), zbuf_g,
-                                 stats_g, u32(ws), u32(hs), np.float32(near), world_g, *frame_args)
+            bind(write_tiles, clip_g, leaves_g, tile_keys_g, tile_start_g, tile_end_g, u32(0), u32(0), u32(band), zbuf_g,
+                 stats_g, u32(ws), u32(hs), np.float32(near), world_g, *frame_args)
             return
-        write_leaves.set_args(clip_g, leaves_g, tile_keys_g, u32(0), u32(0), None, zbuf_g, stats_g, u32(ws),
-                              u32(hs), np.float32(near), world_g)
-        commit.set_args(leaves_g, tile_keys_g, u32(0), u32(0), None, zbuf_g, zrec_g)
+        bind(write_leaves, clip_g, leaves_g, tile_keys_g, u32(0), u32(0), None, zbuf_g, stats_g, u32(ws),
+             u32(hs), np.float32(near), world_g)
+        bind(commit, leaves_g, tile_keys_g, u32(0), u32(0), None, zbuf_g, zrec_g)
         if payload_min is not None:
-            payload_min.set_args(leaves_g, tile_keys_g, u32(0), u32(0), None, zbuf_g)
+            bind(payload_min, leaves_g, tile_keys_g, u32(0), u32(0), None, zbuf_g)
 
     def write_listed(n):
         """Bucket the n listed leaves by tile, nearest first in each (bound_split.cl: leaf_key,
@@ -273,7 +286,7 @@ def subdivide(queue, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf_g,
         nonlocal slots_cap, slots_g
         gsize = _round_up(n, BUCKET_GROUP)
         for kernel in (bucket_count, bucket_scatter):
-            kernel.set_arg(1, u32(n))
+            rebind(kernel, {1: u32(n)})
         for kernel, size, local in ((bucket_count, gsize, None), (bucket_scan, scan_group, (scan_group,)),
                                     (bucket_scatter, gsize, None), (bucket_sort, _round_up(n_tiles, SORT_GROUP), (SORT_GROUP,))):
             stats.events.append(("leaf_sort", cl.enqueue_nd_range_kernel(queue, kernel, (size,), local)))
@@ -284,8 +297,7 @@ def subdivide(queue, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf_g,
             bands = -(-tiles_x // band)
             for cy in range(min(2, tiles_y)):
                 for cx in range(min(2, bands)):
-                    write_tiles.set_arg(5, u32(cx))
-                    write_tiles.set_arg(6, u32(cy))
+                    rebind(write_tiles, {5: u32(cx), 6: u32(cy)})
                     count = (bands - cx + 1) // 2 * ((tiles_y - cy + 1) // 2)
                     stats.events.append(("write_tiles", cl.enqueue_nd_range_kernel(
                         queue, write_tiles, (_round_up(count, TILE_GROUP),), (TILE_GROUP,))))
@@ -297,12 +309,11 @@ def subdivide(queue, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf_g,
                 slots_cap = min(step, max(k, 2 * slots_cap, 1))
                 slots_g = scratch_buffer(ctx, "slots", slots_cap * slot_bytes)
                 for kernel, arg in ((write_leaves, 5), (commit, 4)) + (((payload_min, 4),) if payload_min else ()):
-                    kernel.set_arg(arg, slots_g)
+                    args[kernel][arg] = slots_g
             gsize = _round_up(k, wg)
             for kernel, arg in ((write_leaves, 3), (payload_min, 2), (commit, 2)):
                 if kernel is not None:
-                    kernel.set_arg(arg, u32(first))
-                    kernel.set_arg(arg + 1, u32(k))
+                    rebind(kernel, {arg: u32(first), arg + 1: u32(k)})
                     stats.events.append((kernel.function_name, cl.enqueue_nd_range_kernel(queue, kernel, (gsize,), (wg,))))
 
     def compact(current):
@@ -334,8 +345,7 @@ def subdivide(queue, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf_g,
             write_listed(listed)
             listed = 0
         gsize = _round_up(k, wg)
-        for arg, value in ((2, first), (3, k), (4, top), (6, appended)):
-            bound_split.set_arg(arg, u32(value))
+        rebind(bound_split, {2: u32(first), 3: u32(k), 4: u32(top), 6: u32(appended)})
         stats.events.append(("bound_split", cl.enqueue_nd_range_kernel(queue, bound_split, (gsize,), (wg,))))
         if not stats.chunks:
             stats.events.append(("clear", clear()))
