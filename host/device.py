@@ -242,13 +242,16 @@ _typed = {}   # id(kernel) -> the kernel, whose scalar argument types are declar
 
 
 def set_args(kernel, *args):
-    """kernel.set_args(*args), with the kernel's scalar argument types declared at its first call,
-    from the numpy scalars given (buffers and numpy arrays stay untyped): pyopencl then packs the
-    scalars itself, 1.5 us for bound_split's 14 arguments against 110 us through its generic path
-    (about 12 us a scalar on PoCL; some 0.7 ms of every frame). Each kernel must get the same
-    scalar types at the same places every call."""
+    """kernel.set_args(*args), with the kernel's scalar argument types declared at its first call:
+    those of the numpy scalars given, and raw bytes for numpy arrays (vector values such as
+    float4); buffers stay untyped. pyopencl then packs the scalars itself, 1.5 us for
+    bound_split's 14 arguments against 110 us through its generic path (about 12 us a scalar or
+    vector on PoCL; some 0.7 ms of every frame). Each kernel must get the same kinds of values at
+    the same places every call."""
     if id(kernel) not in _typed:
-        kernel.set_scalar_arg_dtypes([a.dtype if isinstance(a, np.generic) else None for a in args])
+        kernel.set_scalar_arg_dtypes([a.dtype if isinstance(a, np.generic) else
+                                      np.dtype((np.void, a.nbytes)) if isinstance(a, np.ndarray) else None
+                                      for a in args])
         _typed[id(kernel)] = kernel   # kept alive: no other kernel can take its id
     kernel.set_args(*args)
 

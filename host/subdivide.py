@@ -350,7 +350,8 @@ def subdivide(queue, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf_g,
         if not stats.chunks:
             stats.events.append(("clear", clear()))
         read = cl.enqueue_copy(queue, counters, appended_g, is_blocking=False)  # the one read per chunk
-        start()
+        if not stats.chunks:
+            start()
         read.wait()
         children = (int(counters[0]) - appended) % 2**32
         second = (int(counters[2]) - halves) % 2**32
