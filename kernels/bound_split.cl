@@ -568,8 +568,8 @@ inline void write_leaf(__global const clip_patch* patch, sample_box box, work_it
        hold a key nearer than any point of the leaf (`nearest`: leaf_nearest's bits; the leaves
        arrive front to back within a tile, so most hidden ones find theirs covered). A leaf with
        none is done without deriving its control points (a third of the teapot's leaves at
-       1024x1024). Without branches (the outcomes are unpredictable). Each is listed as its column
-       and row in the box, a byte each: no integer divisions later (the vector lanes scalarise them). */
+       1024x1024). Each is listed as its column and row in the box, a byte each: no integer divisions
+       later (the vector lanes scalarise them). */
     ushort cand[LEAF_SAMPLES];
     int nc = 0;
 #if OWNED_TILES
@@ -590,7 +590,7 @@ inline void write_leaf(__global const clip_patch* patch, sample_box box, work_it
             col += run;
         }
     }
-#else
+#else  /* sample by sample, without branches (the outcomes are unpredictable) */
     for (int k = 0, col = 0, row = 0; k < count; ++k, col = col + 1 < box.ni ? col + 1 : 0, row += !col) {
         int open = zbuffer_depth_bits(zbuf, ZBUF_INDEX((uint)(box.i0 + col), (uint)(box.j0 + row), tiles_x)) >= nearest;
         cand[nc] = (ushort)(col | row << 8);
