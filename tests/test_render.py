@@ -279,11 +279,13 @@ def test_owned_tiles_give_the_identical_image(teapot, monkeypatch):
                 assert x.tobytes() == y.tobytes(), (tile, b)
 
 
-def test_owned_tiles_never_read_keys_left_from_an_earlier_frame(teapot):
+def test_owned_tiles_never_read_keys_left_from_an_earlier_frame(teapot, monkeypatch):
     """write_tiles reads only the keys its frame wrote (kernels/zbuffer.h: ZBUF_MASK; the clear
     resets the mask, not the keys): with every kept key set to the nearest possible value (0)
-    between two renders, the second frame is the first, bit for bit."""
+    between two renders, the second frame is the first, bit for bit (write_tiles on any device)."""
     import pyopencl as cl
+    plain = patchcl.device.kernel_defines
+    monkeypatch.setattr(patchcl.device, "kernel_defines", lambda *a, **k: {**plain(*a, **k), "OWNED_TILES": True})
     kw = dict(width=160, height=120, aovs=("uv", "normal"))
     first = _render(teapot, **kw)
     assert first.stats.defines["OWNED_TILES"] and np.count_nonzero(first.alpha) > 3000
