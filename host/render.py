@@ -145,7 +145,7 @@ def render(scene, options=None):
     tiled = _tiled_samples(width, height, devmod.SORT_TILE)   # the z-buffer's samples, whole tiles
     # CPUs: the keys and their written mask in one buffer (kernels/zbuffer.h: ZBUF_MASK); else the
     # keys and the hit records
-    largest = tiled * 8 + tiled // 8 if cpu else tiled * HIT_RECORD.itemsize
+    largest = tiled * 8 + 4 * (tiled // min(devmod.SORT_TILE, 32)) if cpu else tiled * HIT_RECORD.itemsize
     frame_bytes = (largest + (0 if cpu else tiled * 8)
                    + n * (16 + 4 + 12 * (len(options.aovs) if options.specialise else 2)))
     limit = min(dev.global_mem_size * MAX_FRAME_BYTES_FRACTION, dev.max_mem_alloc_size * 4)

@@ -81,8 +81,9 @@ def _background(scene):
 
 
 def clear_frame(queue, program, zbuf_g, scene, w, h, buffers):
-    """Every key empty and every pixel the background (where write_tiles shades as it writes).
-    Returns the launch's event."""
+    """The z-buffer's written mask reset (kernels/zbuffer.h: ZBUF_MASK; the keys are left as they
+    are) and every pixel the background, where write_tiles shades as it writes. Returns the
+    launch's event."""
     return launch(queue, program.clear_frame, (-(-w // 8), h), None, zbuf_g, _background(scene), np.uint32(w),
                   np.uint32(h), *buffers.values())
 

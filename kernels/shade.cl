@@ -5,7 +5,8 @@
    lanes) and the point is the sample's ray at the key's depth; where the record has no normal (a
    collapsed edge) the normal is the patch's there, and without refinement the original patch is
    evaluated at the hit's (u, v) for both. clear_frame (CPUs, where write_tiles shades the samples
-   it wins at once): the empty z-buffer and the background in every output.
+   it wins at once): the z-buffer's written mask reset (zbuffer.h: ZBUF_MASK) and the background
+   in every output.
    At one sample per pixel the resolve stage is this write; a filter comes with anti-aliasing.
 
    Compile-time constants (host/device.py: kernel_defines):

@@ -2,7 +2,9 @@
        key = (float depth bits << 32) | payload,
    so that one atomic min keeps the nearest leaf, and equal depths are decided by the payload, a
    hash of the leaf's identity: the frame is the same whatever order the leaves arrive in.
-   An empty sample holds ZBUF_EMPTY (above every key, since depths are finite and positive).
+   An empty sample holds ZBUF_EMPTY (above every key, since depths are finite and positive); where
+   write_tiles owns the samples, one whose bit in the written mask is clear is empty whatever its
+   key holds (ZBUF_MASK).
 
    Compile-time constants:
      OWNED_TILES    0|1  1: each sample is written by one work-item at a time (bound_split.cl:

@@ -280,22 +280,35 @@ def test_owned_tiles_give_the_identical_image(teapot, monkeypatch):
 
 
 def test_owned_tiles_never_read_keys_left_from_an_earlier_frame(teapot, monkeypatch):
-    """write_tiles reads only the keys its frame wrote (kernels/zbuffer.h: ZBUF_MASK; the clear
-    resets the mask, not the keys): with every kept key set to the nearest possible value (0)
-    between two renders, the second frame is the first, bit for bit (write_tiles on any device)."""
+    """write_tiles reads only the keys its frame wrote, as its written mask says (kernels/zbuffer.h:
+    ZBUF_MASK; the clear resets the mask, not the keys). With the kept keys set to the nearest
+    possible key and every mask bit set between two renders, the second frame is still
+    write_leaves' frame bit for bit: the clear reset every word a sample reads. The teapot on a
+    ground plane that fills the frame, 157x93 (partial tiles at the right and bottom, a width that
+    is no multiple of 8), write_tiles forced on any device."""
+    import importlib
     import pyopencl as cl
+    from conftest import scene_dict
+    ground = flat_patch([(-100, -100, -0.01), (100, -100, -0.01), (-100, 100, -0.01), (100, 100, -0.01)])
+    scene = patchcl.scene_from_dict(scene_dict(
+        np.concatenate([teapot.patches, ground[None]]), width=157, height=93, eye=(3.6, -10.2, 5.7),
+        look_at=(0.2, 0.0, 1.4), up=(0.0, 0.0, 1.0), fov_y=35.0, near=1.0))
     plain = patchcl.device.kernel_defines
-    monkeypatch.setattr(patchcl.device, "kernel_defines", lambda *a, **k: {**plain(*a, **k), "OWNED_TILES": True})
-    kw = dict(width=160, height=120, aovs=("uv", "normal"))
-    first = _render(teapot, **kw)
-    assert first.stats.defines["OWNED_TILES"] and np.count_nonzero(first.alpha) > 3000
-    ctx, queue = patchcl.device.context_for(patchcl.device.select_device(None))
-    zbuf = patchcl.device.scratch_buffer(ctx, "zbuf", 0)   # the frame's z-buffer, kept for the next
-    cl.enqueue_fill_buffer(queue, zbuf, np.uint8(0), 0, zbuf.size).wait()
-    second = _render(teapot, **kw)
-    for a, b in ((first.color, second.color), (first.z, second.z), (first.normal, second.normal),
-                 (first.patch, second.patch), (first.uv, second.uv)):
-        assert a.tobytes() == b.tobytes()
+    kw = dict(aovs=("uv", "normal"))
+    frames = {}
+    for owned in (False, True, True):
+        monkeypatch.setattr(patchcl.device, "kernel_defines", lambda *a, o=owned, **k: {**plain(*a, **k), "OWNED_TILES": o})
+        r = frames[owned] = _render(scene, **kw)
+        assert r.stats.defines["OWNED_TILES"] == owned
+        assert r.alpha[-1].all() and r.alpha[:, -1].all()   # the last row and column are written
+        for name in ("color", "z", "normal", "patch", "uv"):
+            assert getattr(r, name).tobytes() == getattr(frames[False], name).tobytes(), (owned, name)
+        if owned:   # poison what the next frame keeps: keys 0, every mask bit set
+            ctx, queue = patchcl.device.context_for(patchcl.device.select_device(None))
+            zbuf = patchcl.device.scratch_buffer(ctx, "zbuf", 0)
+            tiled = importlib.import_module("patchcl.render")._tiled_samples(157, 93, r.stats.defines["SORT_TILE"])
+            cl.enqueue_fill_buffer(queue, zbuf, np.uint8(0), 0, 8 * tiled)
+            cl.enqueue_fill_buffer(queue, zbuf, np.uint8(0xFF), 8 * tiled, 4 * (tiled // 32)).wait()
 
 
 def test_a_failed_render_leaves_the_queue_running():
