@@ -1,7 +1,8 @@
 """patchcl: an OpenCL renderer of bicubic patches by Catmull subdivision.
 
 The Python package `patchcl` lives in host/; the OpenCL sources in kernels/ ship inside it as the
-subpackage `patchcl.kernels` (found at run time through importlib.resources).
+subpackage `patchcl.kernels`, the scenes as `patchcl.scenes` (found at run time through
+importlib.resources).
 """
 from setuptools import setup
 
@@ -13,9 +14,9 @@ setup(
     long_description_content_type="text/markdown",
     license="MIT",
     python_requires=">=3.10",
-    packages=["patchcl", "patchcl.kernels"],
-    package_dir={"patchcl": "host", "patchcl.kernels": "kernels"},
-    package_data={"patchcl.kernels": ["*.cl", "*.h"]},
+    packages=["patchcl", "patchcl.kernels", "patchcl.scenes"],
+    package_dir={"patchcl": "host", "patchcl.kernels": "kernels", "patchcl.scenes": "scenes"},
+    package_data={"patchcl.kernels": ["*.cl", "*.h"], "patchcl.scenes": ["*.json", "*.bpt"]},
     install_requires=["numpy>=1.22", "pyopencl[pocl]>=2022.1", "OpenImageIO>=2.5"],
     extras_require={"test": ["pytest>=7"]},
     entry_points={"console_scripts": ["patchcl = patchcl.cli:main"]},

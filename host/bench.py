@@ -18,6 +18,7 @@ times hold for the named device only.
 """
 import argparse
 import dataclasses
+import importlib.resources
 import json
 import os
 import shlex
@@ -29,13 +30,13 @@ import tempfile
 import time
 from pathlib import Path
 
+from . import memory
 from .options import RenderOptions
-from .records import HIT_RECORD
+from .output import check_folder, write_atomic
 
 ROOT = Path(__file__).resolve().parents[1]
-# The project's teapot: next to the package in a checkout (editable install), else in the working folder.
-DEFAULT_SCENE = next((p for p in (ROOT / "scenes" / "teapot.json", Path("scenes") / "teapot.json") if p.is_file()),
-                     ROOT / "scenes" / "teapot.json")
+# Newell's teapot, installed with the package (patchcl.scenes: the project's scenes/).
+DEFAULT_SCENE = Path(str(importlib.resources.files("patchcl.scenes") / "teapot.json"))
 TRANSFER_STAGES = ("upload", "readback")
 PEER_SCRIPT = Path("gl_tess") / "gl_tess_render.py"
 # Render flags that bench sets itself (sizes, device) or that make no sense here.
@@ -78,7 +79,7 @@ def _levels(text):
 
 def add_arguments(parser):
     """The flags of `patchcl bench` (also those of tools/bench.py)."""
-    parser.add_argument("--scene", default=str(DEFAULT_SCENE), help="scene file (default: scenes/teapot.json)")
+    parser.add_argument("--scene", default=str(DEFAULT_SCENE), help="scene file (default: Newell's teapot, scenes/teapot.json, installed with patchcl)")
     parser.add_argument("--sizes", type=parse_sizes, default=parse_sizes("512,1024"),
                         help="image sizes, comma-separated, each N (square) or WxH (default: 512,1024)")
     parser.add_argument("--runs", type=int, default=5, help="timed renders per size (default: 5)")
@@ -143,10 +144,12 @@ def run(args):
     scene = patchcl.load_scene(args.scene)
     base = RenderOptions(**{f.name: getattr(args, f.name) for f in dataclasses.fields(RenderOptions)
                             if f.name not in _NOT_BENCH_FLAGS}).validated()
+    if args.json_out:
+        check_folder(args.json_out)   # before the benchmark, not after it
     report = bench(scene, args, base)
     text = json.dumps(report, indent=1) if args.json else markdown(report)
     if args.json_out:
-        Path(args.json_out).write_text(json.dumps(report, indent=1) + "\n", encoding="utf-8")
+        write_atomic(args.json_out, data=(json.dumps(report, indent=1) + "\n").encode("utf-8"))
     print(text)
     return 0 if any(d.get("sizes") for d in report["devices"]) else 1
 
@@ -172,12 +175,9 @@ def _iqr(xs):
 
 
 def frame_buffer_bytes(width, height, defines):
-    """Device frame buffers of one render: 8 B z-buffer key (+ its written-mask bit where write_tiles
-    owns the tiles, OWNED_TILES, else a 32 B hit record for the deferred shading) + 12 B colour +
-    4 B alpha + 4 B depth per sample, + 12 B per AOV written (normal; patch and uv)."""
-    per = (8 + (0.125 if defines.get("OWNED_TILES") else HIT_RECORD.itemsize) + 12 + 4 + 4
-           + 12 * (bool(defines.get("AOV_NORMAL")) + bool(defines.get("AOV_UV"))))
-    return int(width * height * per)
+    """Device frame buffers of one render, as render() checks them (patchcl.memory.frame_bytes)."""
+    n_aovs = bool(defines.get("AOV_NORMAL")) + bool(defines.get("AOV_UV"))
+    return memory.frame_bytes(width, height, n_aovs, bool(defines.get("OWNED_TILES")), defines["SORT_TILE"])[0]
 
 
 def summarise(stats_list):

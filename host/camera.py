@@ -52,7 +52,8 @@ def camera_from_world(eye, look_at, up):
 
 
 def raster_from_camera(width, height, fov_y_deg):
-    f = (height / 2.0) / math.tan(math.radians(fov_y_deg) / 2.0)
+    half = math.tan(math.radians(fov_y_deg) / 2.0)
+    f = (height / 2.0) / half if half > 0.0 else math.inf   # a fov_y that underflows: render() refuses it
     m = np.array([[f, 0.0, -width / 2.0, 0.0],
                   [0.0, -f, -height / 2.0, 0.0],
                   [0.0, 0.0, -1.0, 0.0]])

@@ -2,8 +2,9 @@
 of RenderOptions, so --help documents every option with its default."""
 import argparse
 import dataclasses
-import os
+import signal
 import sys
+import threading
 import warnings
 
 from .options import RenderOptions
@@ -30,8 +31,13 @@ def _add_option_flags(parser):
 
 
 def build_parser():
+    from . import __version__
     parser = argparse.ArgumentParser(
-        prog="patchcl", description="Render bicubic patches by Catmull subdivision on an OpenCL device.")
+        prog="patchcl", description="Render bicubic patches by Catmull subdivision on an OpenCL device.",
+        epilog="Exit status: 0 done; 2 the command or scene is wrong (one 'patchcl: error:' line says "
+               "where); 1 the command was right but the device or the disk failed; 130 on SIGINT and 143 "
+               "on SIGTERM (the line says whether the output was written).")
+    parser.add_argument("--version", action="version", version=f"patchcl {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     r = sub.add_parser("render", help="render a scene to an image",
                        description="Render a scene file (JSON, see the README) to an image. The output's "
@@ -78,36 +84,40 @@ def _devices():
 
 
 def _render(args):
-    from . import load_scene, render, write_image
-    from .output import FORMATS
-    ext = os.path.splitext(args.output)[1].lower()
-    if ext not in FORMATS:
-        raise ValueError(f"{args.output}: unsupported image format {ext or '(none)'!r} "
-                         f"(use one of {', '.join(FORMATS)})")
-    folder = os.path.dirname(os.path.abspath(args.output))
-    if not os.path.isdir(folder):
-        raise ValueError(f"{args.output}: folder {folder} does not exist")
+    from . import load_scene, memory, render, write_image
+    from .device import select_device
+    from .output import check_output_path
+    from .render import check_frame
+    kind = check_output_path(args.output)
+    if not args.verify_max_seconds > 0:
+        raise ValueError(f"--verify-max-seconds: expected a number of seconds > 0, got {args.verify_max_seconds:g}")
     names = [f.name for f in dataclasses.fields(RenderOptions)]
     options = RenderOptions(**{n: getattr(args, n) for n in names}).validated()
-    if options.aovs and ext != ".exr":
+    if options.aovs and kind != "float":
         print(f"patchcl: warning: --aov {','.join(options.aovs)} is written only to .exr files; "
               f"{args.output} gets colour only", file=sys.stderr)
     scene = load_scene(args.scene)
+    w, h = options.width or scene.width, options.height or scene.height
+    written_aovs = options.aovs
     if args.verify:
         from . import truth
-        w, h = options.width or scene.width, options.height or scene.height
         if w * h > VERIFY_MAX_SAMPLES:
             raise ValueError(f"--verify: the float64 truth casts at most {VERIFY_MAX_SAMPLES} samples "
                              f"(4096x4096); {w}x{h} is {w * h}: verify at a smaller --width/--height")
+        options = dataclasses.replace(options, aovs=tuple(dict.fromkeys(written_aovs + ("normal", "uv"))))
+    # The frame and the host memory of the whole command, checked before anything large is allocated.
+    extra = (memory.write_bytes(w, h, kind, len(written_aovs) if kind == "float" else 0)
+             + (memory.TRUTH_BYTES * w * h if args.verify else 0))
+    check_frame(scene, options, select_device(options.device), extra, args.output)
+    if args.verify:
         estimate = truth.estimate_seconds(scene, w, h)
         if not estimate <= args.verify_max_seconds:
             raise ValueError(f"--verify: the float64 truth at {w}x{h} would take about {estimate:.0f} s here, "
                              f"more than --verify-max-seconds {args.verify_max_seconds:g}; verify at a "
                              f"smaller --width/--height or raise the limit")
-        asked = options.aovs
-        options = dataclasses.replace(options, aovs=tuple(dict.fromkeys(asked + ("normal", "uv"))))
     result = render(scene, options)
-    write_image(args.output, result, aovs=options.aovs if not args.verify else asked)
+    write_image(args.output, result, aovs=written_aovs)
+    _state["written"] = args.output
     if args.stats:
         print(result.stats.table())
     if args.verify:
@@ -123,8 +133,21 @@ def _render(args):
     return 0
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised in the main thread like SIGINT's KeyboardInterrupt, so that temporary files
+    are removed on the way out."""
+
+
+def _on_sigterm(signum, frame):
+    raise Terminated()
+
+
+_state = {}   # what the command has finished, for the message on an interrupt
+
+
 def main(argv=None):
     from .device import DeviceError
+    from .output import WriteError
     from .scene import SceneError
     from .subdivide import RenderError
     args = build_parser().parse_args(argv)
@@ -133,20 +156,34 @@ def main(argv=None):
         print(f"patchcl: warning: {message}", file=sys.stderr)
 
     warnings.showwarning = show_warning
+    _state.clear()
+    main_thread = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _on_sigterm) if main_thread else None
     try:
         if args.command in ("bench", "explain"):
             from . import bench, explain
             return (bench if args.command == "bench" else explain).run(args)
         return _devices() if args.command == "devices" else _render(args)
+    except WriteError as e:           # the command was right; the disk or the encoder failed
+        print(f"patchcl: error: {e}", file=sys.stderr)
+        return 1
     except (SceneError, ValueError, OSError, RenderError) as e:
         print(f"patchcl: error: {e}", file=sys.stderr)
         return 2
     except DeviceError as e:
         print(f"patchcl: error: {e}", file=sys.stderr)
         return 1
-    except KeyboardInterrupt:
-        print("patchcl: interrupted", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as e:
+        term = isinstance(e, Terminated)
+        output = getattr(e, "written", None) or _state.get("written")
+        target = getattr(args, "output", None)
+        done = (f"; {output} was written" if output else
+                f"; {target} was not written (a file there before is unchanged)" if target else "")
+        print(f"patchcl: {'terminated' if term else 'interrupted'}{done}", file=sys.stderr)
+        return 128 + (signal.SIGTERM if term else signal.SIGINT)
+    finally:
+        if main_thread:
+            signal.signal(signal.SIGTERM, previous)
 
 
 if __name__ == "__main__":

@@ -18,7 +18,6 @@ import os
 import shutil
 import subprocess
 import sys
-from pathlib import Path
 
 from .options import RenderOptions
 
@@ -179,15 +178,37 @@ def caches(dev, build_opts):
                       "holding program.bc and one compiled kernel per kernel name and work-group size "
                       "(compiled at the first launch with that size); POCL_KERNEL_CACHE=0 disables it"}
     if os.path.isdir(pocl_dir):
-        files = [p for p in Path(pocl_dir).rglob("*") if p.is_file()]
-        pocl["size_mib"] = round(sum(p.stat().st_size for p in files) / 2**20, 2)
-        pocl["programs"] = sum(1 for p in Path(pocl_dir).glob("*/*") if p.is_dir())
+        size, programs = _tree_size(pocl_dir)
+        pocl["size_mib"], pocl["programs"] = round(size / 2**20, 2), programs
     out["pocl"] = pocl
     if "NVIDIA" in platform:
         out["nvidia"] = {"dir": os.environ.get("CUDA_CACHE_PATH") or os.path.expanduser("~/.nv/ComputeCache"),
                          "note": "NVIDIA's driver cache of compiled OpenCL programs (CUDA_CACHE_PATH, "
                                  "CUDA_CACHE_DISABLE=1 disables, CUDA_CACHE_MAXSIZE)"}
     return out
+
+
+def _tree_size(top):
+    """(bytes of the files under `top`, folders two levels down: one a program), skipping whatever
+    vanishes while it is walked (PoCL renames and removes its temporary files as other processes
+    build)."""
+    size, programs, stack = 0, 0, [(top, 0)]
+    while stack:
+        folder, depth = stack.pop()
+        try:
+            entries = list(os.scandir(folder))
+        except OSError:
+            continue
+        for e in entries:
+            try:
+                if e.is_dir(follow_symlinks=False):
+                    programs += depth == 1
+                    stack.append((e.path, depth + 1))
+                elif e.is_file(follow_symlinks=False):
+                    size += e.stat(follow_symlinks=False).st_size
+            except OSError:
+                continue
+    return size, programs
 
 
 def _preprocessor(cpp):

@@ -50,8 +50,10 @@ class RenderOptions:
     def validated(self):
         """A copy with aovs as a tuple of known names; ValueError naming the option otherwise."""
         aovs = self.aovs
-        if isinstance(aovs, str):
-            aovs = tuple(a.strip() for a in aovs.split(",") if a.strip())
+        if isinstance(aovs, str):   # "" is none; "normal,uv" two; an empty name between commas is an error
+            aovs = tuple(a.strip() for a in aovs.split(",")) if aovs.strip() else ()
+            if "" in aovs:
+                raise ValueError(f"aovs: {self.aovs!r} has an empty name (known: {', '.join(AOV_NAMES)})")
         aovs = tuple(dict.fromkeys(aovs))
         for a in aovs:
             if a not in AOV_NAMES:

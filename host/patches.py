@@ -19,8 +19,11 @@ from .records import CLIP_PATCH, WORLD_PATCH
 # exceeds this many samples (or twice the image, if larger): float32 then keeps every subpatch's
 # raster position to about 2^-24 of it, 1e-3 samples.
 PIECE_RATIO = 2.0**14
-MAX_PIECE_LEVELS = 48     # host halvings of one patch, u and v together
+MAX_PIECE_LEVELS = 160    # host halvings of one patch, u and v together (float64 stops them first)
 MAX_PIECES = 2**20        # the host stops splitting beyond this many pieces
+# A piece is not split further once its control net spans less than this fraction of its
+# coordinates' size: float64 halvings then round it by more than 2^-52 / 2^-44 = 1/256 of itself.
+FLOAT64_RESOLUTION = 2.0**-44
 
 
 def clip_xyw(patches, view, samples_per_axis=1):
@@ -58,6 +61,8 @@ class Pieces:
     culled: int          # pieces dropped on the host (off screen or behind the eye)
     levels: int          # most host halvings of any patch
     xyw: np.ndarray = None  # (N, 16, 3) their raster-homogeneous control points (clip_xyw), if kept
+    unresolved: int = 0  # pieces in front of the eye that float32 cannot resolve and float64 cannot split
+    worst_ratio: float = 0.0  # the largest such piece's max(|X|, |Y|) / W, in samples
 
     @property
     def identity(self):
@@ -95,7 +100,7 @@ def make_pieces(patches, view, samples_per_axis=1):
         if ((xy.max(1) >= 0.0).all() and (xy.min(1) <= (ws, hs)).all()
                 and (np.abs(xyw[..., :2]).max((1, 2)) / wmin <= limit).all()):
             return Pieces(ctrl, patch, rect, 0, 0, xyw)
-    done, culled, level = [], 0, 0
+    done, culled, level, unresolved, worst = [], 0, 0, 0, 0.0
     while len(ctrl):
         xyw = clip_xyw(ctrl, view, samples_per_axis)
         X, Y, W = xyw[..., 0], xyw[..., 1], xyw[..., 2]
@@ -114,6 +119,15 @@ def make_pieces(patches, view, samples_per_axis=1):
         split = keep & ~(ratio <= limit)
         if not level and keep.all() and not split.any():   # the patches as they are (the usual case)
             return Pieces(ctrl, patch, rect, 0, 0, xyw)
+        net = ctrl.reshape(len(ctrl), 16, 3)
+        span = (net.max(1) - net.min(1)).max(1)
+        size = np.maximum(np.abs(net).max((1, 2)), np.abs(view.eye).max())
+        fine = span <= FLOAT64_RESOLUTION * size          # float64 cannot split it any further
+        stuck = split & fine & front.all(1)
+        if stuck.any():
+            unresolved += int(stuck.sum())
+            worst = max(worst, float(ratio[stuck].max()))
+        split &= ~fine
         if level >= MAX_PIECE_LEVELS or sum(len(d[0]) for d in done) + 2 * split.sum() > MAX_PIECES:
             split[:] = False
         done.append((ctrl[keep & ~split], patch[keep & ~split], rect[keep & ~split]))
@@ -139,7 +153,7 @@ def make_pieces(patches, view, samples_per_axis=1):
         return Pieces(np.zeros((0, 4, 4, 3)), np.zeros(0, np.int64), np.zeros((0, 4)), culled, 0)
     ctrl, patch, rect = (np.concatenate(x) for x in zip(*done))
     order = np.lexsort((rect[:, 1], rect[:, 0], patch))   # deterministic, by patch then rectangle
-    return Pieces(ctrl[order], patch[order], rect[order], culled, level)
+    return Pieces(ctrl[order], patch[order], rect[order], culled, level, unresolved=unresolved, worst_ratio=worst)
 
 
 def to_clip(patches, view, samples_per_axis=1, xyw=None):
@@ -152,9 +166,18 @@ def to_clip(patches, view, samples_per_axis=1, xyw=None):
         out["x"], out["y"], out["w"] = xyw[..., 0], xyw[..., 1], xyw[..., 2]
     bad = ~(np.isfinite(out["x"]).all(1) & np.isfinite(out["y"]).all(1) & np.isfinite(out["w"]).all(1))
     if bad.any():
-        raise ValueError(f"patch {int(np.flatnonzero(bad)[0])}: control points beyond float32 range "
-                         f"after projection ({int(bad.sum())} such patches)")
+        raise RangeError(int(np.flatnonzero(bad)[0]), int(bad.sum()))
     return out
+
+
+class RangeError(ValueError):
+    """Patches whose projected control points are beyond float32 range: the first one's index
+    (`index`) and how many (`count`)."""
+
+    def __init__(self, index, count):
+        super().__init__(f"patch {index}: control points beyond float32 range after projection "
+                         f"({count} such patches)")
+        self.index, self.count = index, count
 
 
 def to_world(patches, view):

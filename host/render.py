@@ -7,6 +7,7 @@ The stages, each owned by a host module mirroring a kernel file:
                wins at once (after clear_frame), elsewhere shade reads each pixel's winning record
 """
 from dataclasses import dataclass, field
+import math
 import sys
 import time
 import warnings
@@ -15,12 +16,14 @@ import numpy as np
 import pyopencl as cl
 
 from . import device as devmod
+from . import memory
 from .camera import make_view
-from .options import RenderOptions
-from .patches import make_pieces, to_clip, to_world
+from .options import AOV_NAMES, RenderOptions
+from .patches import PIECE_RATIO, RangeError, make_pieces, to_clip, to_world
 from .records import HIT_RECORD
-from .shade import clear_frame, output_planes, read_outputs, shade, shading_args
-from .subdivide import RenderError, collect_counts, subdivide
+from .scene import FLOAT32_MAX
+from .shade import clear_frame, host_unified, output_planes, read_outputs, shade, shading_args
+from .subdivide import RenderError, collect_counts, subdivide, worklist_bytes
 
 MAX_FRAME_BYTES_FRACTION = 0.5  # of the device's global memory, for the frame buffers
 PROFILE_START, PROFILE_END = cl.profiling_info.START, cl.profiling_info.END
@@ -68,7 +71,10 @@ class RenderStats:
         lines = [f"device       {self.device}",
                  f"image        {self.width}x{self.height}, {self.patches} patches, z-buffer {self.zbuffer}",
                  f"pieces       {self.pieces} after the host's float64 splits, {self.pieces_culled} culled there",
-                 f"time         {self.total_ms:.2f} ms total (program builds {self.build_ms:.1f} ms, apart)",
+                 f"time         {self.total_ms:.2f} ms total"
+                 + (f" (program builds {self.build_ms:.1f} ms more, not in it; a first render in a process "
+                    f"also compiles each kernel at its first launch on PoCL, inside host+other)" if self.build_ms else
+                    " (programs built before)"),
                  "stage          launches    device ms   % of total"]
         for stage, ms in self.stage_ms.items():
             share = 100.0 * ms / self.total_ms if self.total_ms else 0.0
@@ -127,9 +133,51 @@ def _zbuffer_mode(dev, options):
     return atomic64
 
 
-def _tiled_samples(width, height, tile):
-    """Samples in the z-buffer: the frame padded to whole tiles (kernels/zbuffer.h: ZBUF_INDEX)."""
-    return -(-width // tile) * tile * (-(-height // tile) * tile)
+def _radiance_bound(scene):
+    """An upper bound of any shaded colour (kernels/shading.h: shade_points): the lights' radiance,
+    a point light's over its least squared distance to the control points' box (the surface lies
+    inside it), times the largest material response. Only past float32 range is the image checked."""
+    total, box = 0.0, None
+    for light in scene.lights:
+        r = max(light.color) * light.intensity
+        if light.kind == "point" and r > 0:
+            if box is None:
+                pts = scene.patches.reshape(-1, 3)
+                box = (pts.min(0), pts.max(0)) if len(pts) else (np.zeros(3), np.zeros(3))
+            gap = np.maximum(0.0, np.maximum(box[0] - light.position, np.asarray(light.position) - box[1]))
+            d2 = float(gap @ gap)
+            r = r / d2 if d2 > 0 else math.inf
+        total += r
+    if not total:
+        return 0.0
+    return total * max(((m.ka + m.kd) * max(m.color) + m.ks * max(m.specular_color) for m in scene.materials),
+                       default=0.0)
+
+
+def _at(scene, key):
+    """The place a render error points at: the scene file and key, as scene errors do."""
+    return f"{scene.path}: {key}" if scene.path else key
+
+
+def check_frame(scene, options, dev, extra_bytes=0, output=None):
+    """The checks made before a render allocates anything large: its frame buffers within the
+    device's memory (RenderError), and the host memory of the render, plus `extra_bytes` (the
+    caller's image file, --verify), within what the process can have (memory.MemoryLimitError).
+    The messages name where the size came from (the scene's image keys or the options)."""
+    width, height = options.width or scene.width, options.height or scene.height
+    size_key = ("width, height (options)" if options.width or options.height
+                else _at(scene, "image.width, image.height"))
+    cpu = bool(dev.type & cl.device_type.CPU)
+    aovs = options.aovs if options.specialise else AOV_NAMES
+    frame, largest = memory.frame_bytes(width, height, len(aovs), cpu, devmod.SORT_TILE)
+    limit = min(dev.global_mem_size * MAX_FRAME_BYTES_FRACTION, dev.max_mem_alloc_size * 4)
+    if (frame > limit or largest > dev.max_mem_alloc_size
+            or memory.tiled_samples(width, height, devmod.SORT_TILE) >= 2**32):
+        raise RenderError(f"{size_key}: a {width}x{height} image needs {frame / 2**30:.2f} GiB of frame buffers; "
+                          f"{devmod.describe(dev)} allows {limit / 2**30:.2f} GiB")
+    needed = memory.render_bytes(width, height, len(scene.patches), aovs, worklist_bytes(options, dev),
+                                 host_unified(dev), cpu, devmod.SORT_TILE)
+    memory.check(needed + extra_bytes, f"{size_key}: a {width}x{height} render" + (f" to {output}" if output else ""))
 
 
 def render(scene, options=None):
@@ -137,28 +185,25 @@ def render(scene, options=None):
     options = (options or RenderOptions()).validated()
     width = options.width or scene.width
     height = options.height or scene.height
-    if not abs(scene.camera.near) < float(np.finfo(np.float32).max):
-        raise RenderError(f"camera.near {scene.camera.near:g} is beyond float32 range")
+    if not abs(scene.camera.near) < FLOAT32_MAX:
+        raise RenderError(f"{_at(scene, 'camera.near')}: {scene.camera.near:g} is beyond float32 range")
     dev = devmod.select_device(options.device)
     cpu = bool(dev.type & cl.device_type.CPU)   # write_tiles shades as it writes: no hit records
-    n = width * height
-    tiled = _tiled_samples(width, height, devmod.SORT_TILE)   # the z-buffer's samples, whole tiles
-    # CPUs: the keys and their written mask in one buffer (kernels/zbuffer.h: ZBUF_MASK); else the
-    # keys and the hit records
-    largest = tiled * 8 + 4 * (tiled // min(devmod.SORT_TILE, 32)) if cpu else tiled * HIT_RECORD.itemsize
-    frame_bytes = (largest + (0 if cpu else tiled * 8)
-                   + n * (16 + 4 + 12 * (len(options.aovs) if options.specialise else 2)))
-    limit = min(dev.global_mem_size * MAX_FRAME_BYTES_FRACTION, dev.max_mem_alloc_size * 4)
-    if frame_bytes > limit or largest > dev.max_mem_alloc_size or tiled >= 2**32:
-        raise RenderError(f"a {width}x{height} image needs {frame_bytes / 2**30:.2f} GiB of frame buffers; "
-                          f"{devmod.describe(dev)} allows {limit / 2**30:.2f} GiB")
+    check_frame(scene, options, dev)
     atomic64 = _zbuffer_mode(dev, options)
     t0 = time.perf_counter()
     view = make_view(scene.camera, width, height)
+    fov_key = _at(scene, "camera.fov_y")
     if not view.focal_px < float(np.finfo(np.float32).max) / max(width, height):
-        raise RenderError(f"camera.fov_y {scene.camera.fov_y:g}: the focal length, {view.focal_px:g} pixels, "
-                          f"is beyond float32 range")
+        raise RenderError(f"{fov_key}: {scene.camera.fov_y:g} degrees: the focal length, {view.focal_px:g} "
+                          f"pixels, is beyond float32 range")
     pieces = make_pieces(scene.patches, view)
+    if pieces.unresolved:
+        raise RenderError(f"{fov_key}: {scene.camera.fov_y:g} degrees magnifies the surface beyond what float64 "
+                          f"control points resolve: {pieces.unresolved} pieces, split on the host as far as "
+                          f"float64 allows, still reach {pieces.worst_ratio:.3g} samples from the view axis per "
+                          f"unit of depth, where float32 holds {PIECE_RATIO:g}; use a fov_y of at least about "
+                          f"{scene.camera.fov_y * pieces.worst_ratio / PIECE_RATIO:.2g}")
     host_ms = 1e3 * (time.perf_counter() - t0)
     t_build = time.perf_counter()
     ctx, queue = devmod.context_for(dev)
@@ -185,19 +230,24 @@ def render(scene, options=None):
             gate.set_status(cl.command_execution_status.COMPLETE)
 
     try:
-        cl.enqueue_barrier(queue, wait_for=[gate])
         clip_np = to_clip(pieces.ctrl, view, xyw=pieces.xyw)
+    except RangeError as e:
+        patch = int(pieces.patch[e.index])
+        k = next((i for i, o in enumerate(scene.objects) if o.first_patch <= patch < o.first_patch + o.count), None)
+        where = _at(scene, f"objects[{k}]" if k is not None else "patches")
+        raise ValueError(f"{where}: patch {patch} lies beyond float32 range from the eye (camera.eye "
+                         f"{[float(c) for c in view.eye]}) once projected; {e.count} pieces do") from None
+    try:
+        cl.enqueue_barrier(queue, wait_for=[gate])
         world_np = to_world(pieces.ctrl, view)
         mf = cl.mem_flags
         events = []
         clip_g = cl.Buffer(ctx, mf.READ_ONLY, max(1, clip_np.nbytes))
         if len(clip_np):
             events.append(("upload", cl.enqueue_copy(queue, clip_g, clip_np, is_blocking=False)))
-        tiled = _tiled_samples(width, height, defines["SORT_TILE"])
+        tiled = memory.tiled_samples(width, height, defines["SORT_TILE"])
         owned = defines["OWNED_TILES"]
-        # OWNED_TILES: the keys, then their written mask, a bit a sample (kernels/zbuffer.h: ZBUF_MASK)
-        mask_run = min(defines["SORT_TILE"], 32)
-        zbuf_g = devmod.scratch_buffer(ctx, "zbuf", 8 * tiled + (4 * (tiled // mask_run) if owned else 0))
+        zbuf_g = devmod.scratch_buffer(ctx, "zbuf", memory.zbuffer_bytes(width, height, defines["SORT_TILE"], owned))
         images, outputs_g = output_planes(queue, defines, width, height)
         zrec_g = None if owned else devmod.scratch_buffer(ctx, "zrec", HIT_RECORD.itemsize * tiled)
         if owned:   # enqueued by subdivide, behind the first launch
@@ -245,6 +295,10 @@ def render(scene, options=None):
                       f"{options.max_level}), {c['precision_limit']} at the limit of float32 precision, "
                       f"{c['eye_discards']} straddling the near plane (max_eye_splits "
                       f"{options.max_eye_splits})", RenderWarning)
+    if _radiance_bound(scene) > FLOAT32_MAX / 8 and not np.isfinite(images["color"]).all():
+        raise RenderError(f"{_at(scene, 'lights, materials')}: the shaded colour overflows float32 at "
+                          f"{int((~np.isfinite(images['color'])).any(-1).sum())} pixels: lower the lights' "
+                          f"intensities or the materials' coefficients")
     patch = uv = None
     if "patch_uv" in images:
         # (piece, u, v on the piece) -> (patch, u, v on the patch), in float64.

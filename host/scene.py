@@ -22,6 +22,8 @@ Unknown keys are not errors: each one gives a `SceneWarning` (``objects[0].colou
 * **integer**: a JSON integer; ``512.0`` is not an integer.
 * **vector**: a list of 3 numbers ``[x, y, z]``.
 * **colour**: a list of 3 numbers, each ``>= 0`` (linear RGB; values above 1 are allowed).
+* Values the device takes in float32 (colours, material coefficients, `near`, a light's colour
+  times its intensity) must stay within float32 range (about 3.4e38).
 * A key that is absent takes its default; ``null`` is not the same as absent and is an error.
 * Relative file names (``"bpt"``) resolve against the folder of the scene file.
 * World space is right-handed; angles are in degrees.
@@ -55,7 +57,7 @@ distant light of intensity 1 shining from the eye, i.e. with `to_light` = the di
 | `eye`     | vector | **required**| position of the eye                                            |
 | `look_at` | vector | **required**| the point at the centre of the image; must differ from `eye`   |
 | `up`      | vector | `[0, 0, 1]` | which way is up; non-zero and not parallel to `look_at - eye`  |
-| `fov_y`   | number | `40`        | vertical field of view in degrees, in (0, 180) exclusive       |
+| `fov_y`   | number | `40`        | vertical field of view in degrees, in (0, 180) exclusive; a view narrower than float64 control points resolve (about 1e-14 degrees for the teapot) is refused by the render |
 | `near`    | number | `0.01`      | near clipping distance along the view axis, `> 0`              |
 
 ## `lights` (each item)
@@ -272,6 +274,7 @@ _TRANSFORM_KEYS = ("matrix", "scale", "rotate", "translate")
 _DEFAULT_AMBIENT_INTENSITY = 0.1
 # Below this sine of the angle between `up` and the view direction, the camera has no defined roll.
 _PARALLEL_TOLERANCE = 1e-9
+FLOAT32_MAX = float(np.finfo(np.float32).max)   # values the device takes in float32 stay below it
 
 
 # --------------------------------------------------------------------------------------------
@@ -425,7 +428,17 @@ def _vec3(value: Any, where: str) -> Vec3:
 
 
 def _color(value: Any, where: str) -> Vec3:
-    return _numbers(value, where, 3, lo=0.0)  # type: ignore[return-value]
+    rgb = _numbers(value, where, 3, lo=0.0)
+    for k, x in enumerate(rgb):
+        _float32(x, _index(where, k))
+    return rgb  # type: ignore[return-value]
+
+
+def _float32(x: float, where: str) -> float:
+    """`x`, which the device takes in float32, or an error past float32's range."""
+    if abs(x) > FLOAT32_MAX:
+        raise _Invalid(where, f"{x:g} is beyond float32 range ({FLOAT32_MAX:g}), which the device computes in")
+    return x
 
 
 def _choice(value: Any, where: str, allowed: Sequence[str], what: str) -> str:
@@ -595,7 +608,7 @@ class _SceneReader:
         look_at = _vec3(f["look_at"], "camera.look_at")
         up = _vec3(f.get("up", (0.0, 0.0, 1.0)), "camera.up")
         fov_y = _number(f.get("fov_y", 40.0), "camera.fov_y", lo=0, hi=180, lo_open=True, hi_open=True)
-        near = _number(f.get("near", 0.01), "camera.near", lo=0, lo_open=True)
+        near = _float32(_number(f.get("near", 0.01), "camera.near", lo=0, lo_open=True), "camera.near")
         with np.errstate(over="ignore"):
             offset = np.subtract(look_at, eye)
         if not np.isfinite(offset).all():
@@ -625,6 +638,9 @@ class _SceneReader:
         f = self.check_keys(obj, where, _LIGHT_KEYS[kind], required=_LIGHT_REQUIRED[kind])
         color = _color(f.get("color", (1.0, 1.0, 1.0)), _key(where, "color"))
         intensity = _number(f.get("intensity", 1.0), _key(where, "intensity"), lo=0)
+        if not max(color) * intensity <= FLOAT32_MAX:   # the device takes colour * intensity in float32
+            raise _Invalid(_key(where, "intensity"), f"colour * intensity, {max(color) * intensity:g}, is beyond "
+                                                     f"float32 range ({FLOAT32_MAX:g})")
         to_light = position = None
         if kind == "distant":
             direction = _unit(_vec3(f["to_light"], _key(where, "to_light")))
@@ -650,11 +666,12 @@ class _SceneReader:
         return Material(
             name=name,
             color=_color(f.get("color", d.color), _key(where, "color")),
-            ka=_number(f.get("ka", d.ka), _key(where, "ka"), lo=0),
-            kd=_number(f.get("kd", d.kd), _key(where, "kd"), lo=0),
-            ks=_number(f.get("ks", d.ks), _key(where, "ks"), lo=0),
+            ka=_float32(_number(f.get("ka", d.ka), _key(where, "ka"), lo=0), _key(where, "ka")),
+            kd=_float32(_number(f.get("kd", d.kd), _key(where, "kd"), lo=0), _key(where, "kd")),
+            ks=_float32(_number(f.get("ks", d.ks), _key(where, "ks"), lo=0), _key(where, "ks")),
             specular_color=_color(f.get("specular_color", d.specular_color), _key(where, "specular_color")),
-            exponent=_number(f.get("exponent", d.exponent), _key(where, "exponent"), lo=0, lo_open=True),
+            exponent=_float32(_number(f.get("exponent", d.exponent), _key(where, "exponent"), lo=0, lo_open=True),
+                              _key(where, "exponent")),
         )
 
     def objects(

@@ -46,7 +46,7 @@ def output_planes(queue, defines, w, h):
     # On a device sharing the host's memory (PoCL) the kernels write straight into the result arrays
     # (CL_MEM_USE_HOST_PTR over page-aligned arrays; mapping them for reading copies nothing):
     # 20 MB of copying at 1024x1024 saved. Elsewhere the planes are device buffers read back.
-    zero_copy = _host_unified(queue.device)
+    zero_copy = host_unified(queue.device)
     result = {name: _page_aligned((h, w) + shape) if zero_copy else np.empty((h, w) + shape, np.float32)
               for name, shape in outputs.items()}
     mf = cl.mem_flags
@@ -101,7 +101,7 @@ def shade(queue, program, zbuf_g, zrec_g, world_g, scene, w, h, shading, buffers
 def read_outputs(queue, result, buffers):
     """The output planes into host memory once the kernels have written them: (result, [(stage,
     event)])."""
-    zero_copy = _host_unified(queue.device)
+    zero_copy = host_unified(queue.device)
     events, maps = [], []
     for name, a in result.items():
         if zero_copy:   # not blocking: one wait for all the maps (each blocking map was a round trip)
@@ -120,7 +120,8 @@ def read_outputs(queue, result, buffers):
 PAGE = 4096
 
 
-def _host_unified(dev):
+def host_unified(dev):
+    """Whether the device works in the host's memory (PoCL): its buffers are then host memory."""
     try:
         return bool(dev.host_unified_memory)   # deprecated since OpenCL 2.0; absent on some runtimes
     except cl.Error:

@@ -129,6 +129,12 @@ def chunk_item_bytes(slots_per_item):
     return slots_per_item * LEAF_SLOT.itemsize + LEAF_LIST_CHUNKS * LEAF_BYTES
 
 
+def worklist_bytes(options, dev):
+    """The worklist's bytes: the budget, within a share of the device's memory too (next to the
+    frame buffers)."""
+    return min(int(options.budget_mib * 2**20), int(POOL_MEMORY_FRACTION * dev.global_mem_size))
+
+
 def schedule_depth(max_level):
     """Pool items per chunk item the schedule keeps room for (the module's docstring)."""
     return 7 * (2 * max_level // 3 + 1) + 16
@@ -172,13 +178,10 @@ def subdivide(queue, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf_g,
 
     Returns SubdivisionStats. Raises BudgetError if the budget holds less than the work needs."""
     ctx = queue.context
-    stats = SubdivisionStats(bytes_budget=int(options.budget_mib * 2**20))
     owned = programs["owned_tiles"]  # write_tiles: no slots, no commit (bound_split.cl: OWNED_TILES)
     slots_per_item = 0 if owned else leaf_samples(options.leaf_size)
-    # The pool within a share of the device's memory too, next to the frame buffers.
-    memory_cap = int(POOL_MEMORY_FRACTION * ctx.devices[0].global_mem_size)
-    capped = memory_cap < stats.bytes_budget
-    stats.bytes_budget = min(stats.bytes_budget, memory_cap)
+    stats = SubdivisionStats(bytes_budget=worklist_bytes(options, ctx.devices[0]))
+    capped = stats.bytes_budget < int(options.budget_mib * 2**20)
     stats.root_level = root_level(n_patches, options.max_level, ws * hs)
     n_roots = n_patches * 4**stats.root_level
     capacity, max_chunk = schedule(stats.bytes_budget, ctx.devices[0].max_mem_alloc_size, n_roots,

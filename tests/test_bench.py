@@ -43,8 +43,10 @@ def test_bench_json_has_every_field_and_a_missing_peer_is_reported(tmp_path):
         assert st["launches"] >= 1 and st["ms_median"] >= 0 and "pct_of_frame" in st
     assert s["stages"]["upload"]["kind"] == "transfer" and s["stages"]["bound_split"]["kind"] == "kernel"
     assert sum(s["items_per_level"]) >= s["leaves"] > 0
-    records = 1 / 8 if s["defines"]["OWNED_TILES"] else 32  # the written mask, or hit records where shading is deferred
-    assert s["frame_buffer_bytes"] == 24 * 16 * (8 + records + 12 + 4 + 4)  # key, colour, alpha, depth; no AOVs
+    # the z-buffer padded to whole 32x32 tiles: 8 B keys and the written mask (a bit a sample), or
+    # keys and 32 B hit records where shading is deferred; then colour, alpha and depth, no AOVs
+    per_tiled = 8 + 1 / 8 if s["defines"]["OWNED_TILES"] else 8 + 32
+    assert s["frame_buffer_bytes"] == 32 * 32 * per_tiled + 24 * 16 * (12 + 4 + 4)
     assert s["generic"]["defines"]["N_DISTANT"] == -1 and s["generic"]["ratio_median"] > 0
     assert "no peer renderer at" in report["peers"]["error"] and report["peers"]["runs"] == []
 

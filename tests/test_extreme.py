@@ -32,6 +32,7 @@ ray-cast comparisons that take more than a few seconds.
 import contextlib
 import dataclasses
 import importlib.util
+import json
 import math
 import signal
 import subprocess
@@ -225,10 +226,15 @@ def _cameras_rays(r):
 
 
 def test_scene_files_are_up_to_date(tmp_path):
-    """scenes/extreme/ holds exactly what tools/make_extreme.py writes (byte for byte)."""
+    """scenes/extreme/ holds what tools/make_extreme.py writes (numbers to float64 rounding: numpy
+    builds differ in the last bits of matrix products), and the check sees a changed number."""
     assert mx.main(["--check"]) == 0
     assert mx.main(["--out", str(tmp_path)]) == 0
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted(p.name for p in EXTREME.glob("*.json"))
+    scene = json.loads((tmp_path / "near_far_ratio.json").read_text())
+    scene["camera"]["fov_y"] *= 1 + 1e-9
+    (tmp_path / "near_far_ratio.json").write_text(json.dumps(scene))
+    assert mx.main(["--check", "--out", str(tmp_path)]) == 1
 
 
 # --------------------------------------------------------------------------------------------

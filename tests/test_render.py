@@ -306,7 +306,7 @@ def test_owned_tiles_never_read_keys_left_from_an_earlier_frame(teapot, monkeypa
         if owned:   # poison what the next frame keeps: keys 0, every mask bit set
             ctx, queue = patchcl.device.context_for(patchcl.device.select_device(None))
             zbuf = patchcl.device.scratch_buffer(ctx, "zbuf", 0)
-            tiled = importlib.import_module("patchcl.render")._tiled_samples(157, 93, r.stats.defines["SORT_TILE"])
+            tiled = importlib.import_module("patchcl.memory").tiled_samples(157, 93, r.stats.defines["SORT_TILE"])
             cl.enqueue_fill_buffer(queue, zbuf, np.uint8(0), 0, 8 * tiled)
             cl.enqueue_fill_buffer(queue, zbuf, np.uint8(0xFF), 8 * tiled, 4 * (tiled // 32)).wait()
 

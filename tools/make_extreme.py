@@ -4,6 +4,7 @@
 
     python tools/make_extreme.py             # (re)write scenes/extreme/*.json
     python tools/make_extreme.py --check     # exit 1 if a file differs from what would be written
+                                             # (numbers compared to a relative 1e-12: float64 rounding)
 
 Everything is computed here, in float64, from constants named below (tests/test_extreme.py reads
 them for its analytic answers), so the files are reproducible byte for byte. Scenes that need the
@@ -348,6 +349,18 @@ def dumps(value, indent=0):
     return pad + json.dumps(value, allow_nan=False)
 
 
+def _same(a, b, rtol=1e-12):
+    """Equal structure, keys and strings, numbers equal to float64 rounding (numpy builds differ in
+    the last bits of matrix products)."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        return a.keys() == b.keys() and all(_same(a[k], b[k], rtol) for k in a)
+    if isinstance(a, list) and isinstance(b, (list, tuple)):
+        return len(a) == len(b) and all(_same(x, y, rtol) for x, y in zip(a, b))
+    if isinstance(a, (int, float)) and isinstance(b, (int, float)) and not isinstance(a, bool) and not isinstance(b, bool):
+        return a == b or abs(a - b) <= rtol * max(abs(a), abs(b))
+    return a == b
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--check", action="store_true", help="compare with the files instead of writing them")
@@ -359,7 +372,7 @@ def main(argv=None):
         text = dumps(scene) + "\n"
         path = args.out / name
         if args.check:
-            if not path.exists() or path.read_text(encoding="utf-8") != text:
+            if not path.exists() or not _same(json.loads(path.read_text(encoding="utf-8")), scene):
                 differ.append(name)
         else:
             path.write_text(text, encoding="utf-8")
