@@ -31,7 +31,7 @@ import time
 from pathlib import Path
 
 from . import memory
-from .options import RenderOptions
+from .options import RenderOptions, add_flags, from_args
 from .output import check_folder, write_atomic
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -110,30 +110,8 @@ def add_arguments(parser):
                         help="the peers folder (default: PATCHCL_PEER_DIR, else ../shared/peers next to "
                              "the project)")
     parser.add_argument("-q", "--quiet", action="store_true", help="no progress lines on stderr")
-    defaults = RenderOptions()
-    for f in dataclasses.fields(RenderOptions):
-        if f.name in _NOT_BENCH_FLAGS:
-            continue
-        doc, default = f.metadata["doc"], getattr(defaults, f.name)
-        if f.name == "aovs":
-            parser.add_argument("--aov", dest="aovs", default="", metavar="LIST", help=doc)
-        elif isinstance(default, bool):
-            parser.add_argument("--" + f.name.replace("_", "-"), dest=f.name, default=default,
-                                action=argparse.BooleanOptionalAction,
-                                help=f"render option: {doc} (default: {'on' if default else 'off'})")
-        else:
-            choices = f.metadata.get("choices")
-            parser.add_argument("--" + f.name.replace("_", "-"), dest=f.name, type=f.metadata["type"],
-                                default=default, choices=choices,
-                                metavar=None if choices else f.name.split("_")[-1].upper(),
-                                help=f"render option: {doc} (default: {default})")
+    add_flags(parser, exclude=_NOT_BENCH_FLAGS, prefix="render option: ")
     return parser
-
-
-def main(argv=None):
-    """tools/bench.py: the same as `patchcl bench ARGS`."""
-    from .cli import main as cli_main
-    return cli_main(["bench", *(sys.argv[1:] if argv is None else argv)])
 
 
 def run(args):
@@ -142,8 +120,7 @@ def run(args):
     if args.runs < 1 or args.warmup < 0 or args.reference_size < 0:
         raise ValueError("bench: --runs must be >= 1, --warmup >= 0 and --reference-size >= 0")
     scene = patchcl.load_scene(args.scene)
-    base = RenderOptions(**{f.name: getattr(args, f.name) for f in dataclasses.fields(RenderOptions)
-                            if f.name not in _NOT_BENCH_FLAGS}).validated()
+    base = from_args(args, exclude=_NOT_BENCH_FLAGS)
     if args.json_out:
         check_folder(args.json_out)   # before the benchmark, not after it
     report = bench(scene, args, base)

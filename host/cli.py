@@ -7,27 +7,9 @@ import sys
 import threading
 import warnings
 
-from .options import RenderOptions
+from .options import add_flags, from_args
 
 VERIFY_MAX_SAMPLES = 4096 * 4096  # the truth holds a few float64 arrays per sample
-
-
-def _add_option_flags(parser):
-    defaults = RenderOptions()
-    for f in dataclasses.fields(RenderOptions):
-        flag = "--" + f.name.replace("_", "-")
-        doc = f.metadata["doc"]
-        default = getattr(defaults, f.name)
-        if f.name == "aovs":
-            parser.add_argument("--aov", dest="aovs", default="", metavar="LIST", help=doc)
-        elif isinstance(default, bool):
-            parser.add_argument(flag, dest=f.name, default=default, action=argparse.BooleanOptionalAction,
-                                help=f"{doc} (default: {'on' if default else 'off'})")
-        else:
-            choices = f.metadata.get("choices")
-            shown = "" if default is None else f" (default: {default})"
-            parser.add_argument(flag, dest=f.name, type=f.metadata["type"], default=default, choices=choices,
-                                metavar=None if choices else f.name.split("_")[-1].upper(), help=doc + shown)
 
 
 def build_parser():
@@ -53,7 +35,7 @@ def build_parser():
                         "and print the measured error of the render against it (patchcl.metrics)")
     r.add_argument("--verify-max-seconds", type=float, default=300.0, metavar="SECONDS",
                    help="refuse --verify when the truth is estimated to take longer than this (default: 300)")
-    _add_option_flags(r)
+    add_flags(r)
     sub.add_parser("devices", help="list OpenCL platforms and devices",
                    description="List OpenCL platforms and devices with the P:D indices that --device "
                                "and PYOPENCL_CTX take.")
@@ -64,7 +46,7 @@ def build_parser():
     e = sub.add_parser("explain", help="show the kernel features, defines and build options of a render",
                        description=explain.__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     explain.add_arguments(e)
-    _add_option_flags(e)
+    add_flags(e)
     return parser
 
 
@@ -91,8 +73,7 @@ def _render(args):
     kind = check_output_path(args.output)
     if not args.verify_max_seconds > 0:
         raise ValueError(f"--verify-max-seconds: expected a number of seconds > 0, got {args.verify_max_seconds:g}")
-    names = [f.name for f in dataclasses.fields(RenderOptions)]
-    options = RenderOptions(**{n: getattr(args, n) for n in names}).validated()
+    options = from_args(args)
     if options.aovs and kind != "float":
         print(f"patchcl: warning: --aov {','.join(options.aovs)} is written only to .exr files; "
               f"{args.output} gets colour only", file=sys.stderr)

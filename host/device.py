@@ -297,13 +297,14 @@ def kernel_defines(scene, options, atomic64, cpu=False, relaxed=False, clwb=Fals
     """The one dict of -D defines that specialises the kernels to a scene and its options.
     With options.specialise off every feature is compiled in: light counts become kernel arguments
     (N_DISTANT = N_POINT = -1), specular and both AOVs on (their buffers are then written too).
-    cpu: the device is a CPU (bound_split.cl: OWNED_TILES); relaxed: it has relaxed atomic loads
+    cpu: the device is a CPU (owned_tiles); relaxed: it has relaxed atomic loads
     (has_relaxed_loads); clwb: build with the CLWB feature (adds_clwb)."""
     kinds = [light.kind for light in scene.lights]
     n_lit = kinds.count("distant") + kinds.count("point")
     used = set(np.asarray(scene.patch_material).tolist())
     every = not options.specialise
     power = 0 if every else specular_power(scene.materials[m] for m in used)
+    owned = owned_tiles(options, cpu)
     return {
         "MAX_LEVEL": options.max_level,
         "MAX_EYE_SPLITS": options.max_eye_splits,
@@ -314,10 +315,10 @@ def kernel_defines(scene, options, atomic64, cpu=False, relaxed=False, clwb=Fals
         "REFINE": bool(options.refine),
         "REFINE_TOL": REFINE_TOL,
         "SUBDIVISION": SUBDIVISION_FORMS.index(options.subdivision),
-        "OWNED_TILES": bool(cpu),
+        "OWNED_TILES": owned,
         "SORT_TILE": SORT_TILE,
         "ZBUF_ATOMIC64": bool(atomic64),
-        "ZBUF_RELAXED_LOAD": bool(relaxed) and not cpu,  # write_tiles reads its tiles plainly
+        "ZBUF_RELAXED_LOAD": bool(relaxed) and not owned,  # write_tiles reads its tiles plainly
         "TARGET_CLWB": bool(clwb),
         "N_DISTANT": -1 if every else kinds.count("distant"),
         "N_POINT": -1 if every else kinds.count("point"),
@@ -328,6 +329,13 @@ def kernel_defines(scene, options, atomic64, cpu=False, relaxed=False, clwb=Fals
         "AOV_NORMAL": every or "normal" in options.aovs,
         "AOV_UV": every or "uv" in options.aovs,
     }
+
+
+def owned_tiles(options, cpu):
+    """Whether leaves are written by write_tiles (OWNED_TILES: plain writes into owned screen tiles,
+    shading as they write) rather than write_leaves' atomics: options.leaf_writes, where 'auto' is
+    owned on CPUs (no atomics in the hot loop, no hit records, no shading pass)."""
+    return cpu if options.leaf_writes == "auto" else options.leaf_writes == "owned"
 
 
 MAX_SPECULAR_POWER = 256  # an integer exponent up to this is compiled in as products (SPECULAR_POWER)

@@ -12,14 +12,13 @@ source, and neither PoCL nor NVIDIA's driver exposes its compiler's preprocessor
 runs a C preprocessor on the kernel files with the same -D and -I options (and says which).
 No context is created and nothing is built (the device is only looked up, for the z-buffer mode).
 """
-import dataclasses
 import json
 import os
 import shutil
 import subprocess
 import sys
 
-from .options import RenderOptions
+from .options import from_args
 
 # Preprocessors tried in order for --source: (command, arguments before the -D/-I options).
 PREPROCESSORS = (("cpp", ["-P", "-x", "c"]), ("gcc", ["-E", "-P", "-x", "c"]),
@@ -40,8 +39,7 @@ def add_arguments(parser):
 
 def run(args):
     import patchcl
-    names = [f.name for f in dataclasses.fields(RenderOptions)]
-    options = RenderOptions(**{n: getattr(args, n) for n in names}).validated()
+    options = from_args(args)
     scene = patchcl.load_scene(args.scene)
     info = explain(scene, options, source=args.source, cpp=args.cpp)
     print(json.dumps(info, indent=1) if args.json else text(info))
@@ -106,9 +104,12 @@ def features(scene, options, defines, zreason):
          ("specialise off: both written" if not options.specialise else "--aov") + " (AOV_NORMAL, AOV_UV)"),
         ("z-buffer", "atomic64" if d.get("ZBUF_ATOMIC64") else "two-pass", zreason + " (ZBUF_ATOMIC64)"),
         ("leaf writes", "by tile" if d.get("OWNED_TILES") else "atomic",
-         ("a CPU: one work-item per row (or band of a row) of screen tiles, launches of rows two apart, plain "
-          "z-buffer writes, each sample shaded as it is won (no hit records, no shade pass)"
-          if d.get("OWNED_TILES") else "not a CPU: one work-item per leaf, atomic_min, then commit and shade")
+         (f"--leaf-writes {options.leaf_writes}" + (" on a CPU" if options.leaf_writes == "auto" and
+                                                    d.get("OWNED_TILES") else " on a device that is no CPU"
+                                                    if options.leaf_writes == "auto" else "") + ": "
+          + ("one work-item per row (or band of a row) of screen tiles, launches of rows two apart, plain "
+             "z-buffer writes, each sample shaded as it is won (no hit records, no shade pass)"
+             if d.get("OWNED_TILES") else "one work-item per leaf, atomic_min, then commit and shade"))
          + " (OWNED_TILES, SORT_TILE)"),
         ("early z", "plain loads" if d.get("OWNED_TILES") else
          "relaxed loads" if d.get("ZBUF_RELAXED_LOAD") else "atomic OR",

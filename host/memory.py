@@ -43,16 +43,16 @@ def zbuffer_bytes(width, height, tile, owned):
     return 8 * tiled + (4 * (tiled // min(tile, 32)) if owned else 0)
 
 
-def frame_bytes(width, height, n_aovs, cpu, tile):
-    """(device frame-buffer bytes, the largest single buffer): on CPUs the z-buffer with its mask,
-    elsewhere the keys and the hit records; then the output planes."""
+def frame_bytes(width, height, n_aovs, owned, tile):
+    """(device frame-buffer bytes, the largest single buffer): where write_tiles owns the tiles
+    (OWNED_TILES) the z-buffer with its mask, else the keys and the hit records; then the outputs."""
     tiled = tiled_samples(width, height, tile)
-    largest = zbuffer_bytes(width, height, tile, True) if cpu else tiled * HIT_RECORD.itemsize
-    total = largest + (0 if cpu else tiled * 8) + width * height * (OUTPUT_BYTES + AOV_BYTES * n_aovs)
+    largest = zbuffer_bytes(width, height, tile, True) if owned else tiled * HIT_RECORD.itemsize
+    total = largest + (0 if owned else tiled * 8) + width * height * (OUTPUT_BYTES + AOV_BYTES * n_aovs)
     return total, largest
 
 
-def render_bytes(width, height, n_patches, aovs, worklist_bytes, unified, cpu, tile):
+def render_bytes(width, height, n_patches, aovs, worklist_bytes, unified, owned, tile):
     """Host bytes of one render: the returned arrays and their conversion; where the device shares
     the host's memory (unified), the frame buffers and the worklist too."""
     n = width * height
@@ -60,7 +60,7 @@ def render_bytes(width, height, n_patches, aovs, worklist_bytes, unified, cpu, t
     if "uv" in aovs:
         total += n * UV_RESULT_BYTES
     if unified:
-        device, _ = frame_bytes(width, height, len(aovs), cpu, tile)
+        device, _ = frame_bytes(width, height, len(aovs), owned, tile)
         total += device - n * (OUTPUT_BYTES + AOV_BYTES * len(aovs)) + worklist_bytes
     return total
 

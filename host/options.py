@@ -1,10 +1,13 @@
-"""RenderOptions: every knob of a render, with its type, default and one line of doc. The CLI's
-flags are built from these fields (host/cli.py), so the two never disagree."""
+"""RenderOptions: every knob of a render, with its type, default and one line of doc. The command
+line's render flags (render, explain and bench) are built from these fields by add_flags() and read
+back by from_args(), so the flags and the options never disagree."""
+import argparse
 from dataclasses import dataclass, field, fields
 
 AOV_NAMES = ("normal", "uv")
 ZBUFFER_MODES = ("auto", "atomic64", "two-pass")
 SUBDIVISION_FORMS = ("restriction", "casteljau", "catmull")
+LEAF_WRITES = ("auto", "owned", "atomic")
 MIN_LEAF_SIZE, MAX_LEAF_SIZE = 1.0 / 64, 16.0  # samples; a leaf writes at most (MAX_LEAF_SIZE + 1)^2 samples
 MAX_BUDGET_MIB = 2**24  # 16 TiB: beyond any device; the pool is capped by the device's allocation limit
 
@@ -42,6 +45,12 @@ class RenderOptions:
                                    "is discarded (and counted)", type=int)
     max_subpatches_per_sample: int = _opt(256, "stop with an error when subdivision examines more "
                                                "subpatches than this per sample (a runaway view)", type=int)
+    leaf_writes: str = _opt("auto", "how leaves write the z-buffer, a testing and benchmarking knob: owned "
+                                   "(write_tiles: a work-item owns a band of screen tiles, plain writes, each "
+                                   "sample shaded as it is won), atomic (write_leaves: a work-item per leaf, "
+                                   "atomic_min, then commit and a shading pass), auto (owned on CPUs, atomic "
+                                   "elsewhere); every choice gives the same frame",
+                            type=str, choices=LEAF_WRITES)
     two_sided: bool = _opt(True, "shade both sides of a surface (turn the normal to the viewer)")
     progress: bool = _opt(False, "print progress of the subdivision to stderr")
     specialise: bool = _opt(True, "build the kernels with only the features the scene and options use; "
@@ -75,6 +84,8 @@ class RenderOptions:
                              f"got {self.leaf_size!r}")
         if self.subdivision not in SUBDIVISION_FORMS:
             raise ValueError(f"subdivision: expected one of {', '.join(SUBDIVISION_FORMS)}, got {self.subdivision!r}")
+        if self.leaf_writes not in LEAF_WRITES:
+            raise ValueError(f"leaf_writes: expected one of {', '.join(LEAF_WRITES)}, got {self.leaf_writes!r}")
         if self.zbuffer not in ZBUFFER_MODES:
             raise ValueError(f"zbuffer: expected one of {', '.join(ZBUFFER_MODES)}, got {self.zbuffer!r}")
         if not (isinstance(self.max_level, int) and 1 <= self.max_level <= 30):
@@ -84,3 +95,31 @@ class RenderOptions:
         out = RenderOptions(**{f.name: getattr(self, f.name) for f in fields(self)})
         out.aovs = aovs
         return out
+
+
+def add_flags(parser, exclude=(), prefix=""):
+    """Add a flag for every RenderOptions field not in `exclude`, with its doc and default; `prefix`
+    starts each help text (bench: 'render option: ')."""
+    defaults = RenderOptions()
+    for f in fields(RenderOptions):
+        if f.name in exclude:
+            continue
+        flag = "--" + f.name.replace("_", "-")
+        doc = prefix + f.metadata["doc"]
+        default = getattr(defaults, f.name)
+        if f.name == "aovs":
+            parser.add_argument("--aov", dest="aovs", default="", metavar="LIST", help=doc)
+        elif isinstance(default, bool):
+            parser.add_argument(flag, dest=f.name, default=default, action=argparse.BooleanOptionalAction,
+                                help=f"{doc} (default: {'on' if default else 'off'})")
+        else:
+            choices = f.metadata.get("choices")
+            shown = "" if default is None else f" (default: {default})"
+            parser.add_argument(flag, dest=f.name, type=f.metadata["type"], default=default, choices=choices,
+                                metavar=None if choices else f.name.split("_")[-1].upper(), help=doc + shown)
+
+
+def from_args(args, exclude=()):
+    """The validated RenderOptions of parsed flags (add_flags), defaults for the fields in `exclude`."""
+    return RenderOptions(**{f.name: getattr(args, f.name) for f in fields(RenderOptions)
+                            if f.name not in exclude}).validated()

@@ -168,15 +168,16 @@ def check_frame(scene, options, dev, extra_bytes=0, output=None):
     size_key = ("width, height (options)" if options.width or options.height
                 else _at(scene, "image.width, image.height"))
     cpu = bool(dev.type & cl.device_type.CPU)
+    owned = devmod.owned_tiles(options, cpu)
     aovs = options.aovs if options.specialise else AOV_NAMES
-    frame, largest = memory.frame_bytes(width, height, len(aovs), cpu, devmod.SORT_TILE)
+    frame, largest = memory.frame_bytes(width, height, len(aovs), owned, devmod.SORT_TILE)
     limit = min(dev.global_mem_size * MAX_FRAME_BYTES_FRACTION, dev.max_mem_alloc_size * 4)
     if (frame > limit or largest > dev.max_mem_alloc_size
             or memory.tiled_samples(width, height, devmod.SORT_TILE) >= 2**32):
         raise RenderError(f"{size_key}: a {width}x{height} image needs {frame / 2**30:.2f} GiB of frame buffers; "
                           f"{devmod.describe(dev)} allows {limit / 2**30:.2f} GiB")
     needed = memory.render_bytes(width, height, len(scene.patches), aovs, worklist_bytes(options, dev),
-                                 host_unified(dev), cpu, devmod.SORT_TILE)
+                                 host_unified(dev), owned, devmod.SORT_TILE)
     memory.check(needed + extra_bytes, f"{size_key}: a {width}x{height} render" + (f" to {output}" if output else ""))
 
 
@@ -188,7 +189,7 @@ def render(scene, options=None):
     if not abs(scene.camera.near) < FLOAT32_MAX:
         raise RenderError(f"{_at(scene, 'camera.near')}: {scene.camera.near:g} is beyond float32 range")
     dev = devmod.select_device(options.device)
-    cpu = bool(dev.type & cl.device_type.CPU)   # write_tiles shades as it writes: no hit records
+    cpu = bool(dev.type & cl.device_type.CPU)
     check_frame(scene, options, dev)
     atomic64 = _zbuffer_mode(dev, options)
     t0 = time.perf_counter()

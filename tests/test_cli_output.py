@@ -49,10 +49,22 @@ def test_python_dash_m_and_devices_list_pocl():
 
 
 def test_help_documents_every_option():
+    """Every RenderOptions field has its flag, with the start of its doc, in render's, explain's
+    and (but for size, device and progress) bench's --help; the list comes from the dataclass."""
+    import dataclasses
+    from patchcl.bench import _NOT_BENCH_FLAGS
+    for command, skip in (("render", ()), ("explain", ()), ("bench", _NOT_BENCH_FLAGS)):
+        p = run(sys.executable, "-m", "patchcl", command, "--help")
+        assert p.returncode == 0
+        text = " ".join(p.stdout.split())          # argparse's line wrapping undone
+        for f in dataclasses.fields(patchcl.RenderOptions):
+            if f.name in skip:
+                continue
+            flag = "--aov" if f.name == "aovs" else "--" + f.name.replace("_", "-")
+            assert flag in text, (command, flag)
+            assert " ".join(f.metadata["doc"].split()[:4]) in text, (command, f.name)
     p = run(sys.executable, "-m", "patchcl", "render", "--help")
-    assert p.returncode == 0
-    for flag in ("--width", "--height", "--device", "--aov", "--budget-mib", "--work-group-size",
-                 "--zbuffer", "--max-level", "--max-eye-splits", "--two-sided", "--progress", "--stats", "-o"):
+    for flag in ("--stats", "-o", "--verify", "--verify-max-seconds", "-q"):
         assert flag in p.stdout
 
 

@@ -232,21 +232,21 @@ def test_bit_identical_across_runs_work_group_sizes_and_zbuffer_modes(teapot):
 
 
 def test_gpu_kernels_give_the_identical_image(teapot, monkeypatch):
-    """The kernels as a GPU gets them (write_leaves with atomic z-buffer writes and commit, early z
-    reading the z-buffer with an atomic OR of 0, no CLWB feature) give the frame of the CPU's
-    (write_tiles, relaxed loads where OpenCL C 3.0 has them, CLWB where PoCL's builtins need it to
-    inline): the z-buffer keeps the least key."""
+    """The kernels as a GPU gets them (leaf_writes 'atomic': write_leaves with atomic z-buffer
+    writes, commit and the shade pass; early z reading the z-buffer with relaxed atomic loads and,
+    as on a device without OpenCL C 3.0, with an atomic OR of 0) give the frame of the CPU's
+    (write_tiles, plain loads, CLWB where PoCL's builtins need it to inline): the z-buffer keeps
+    the least key."""
     kw = dict(width=128, height=128, aovs=("uv", "normal"))
     dev = patchcl.device.select_device(None)
     cpu = _render(teapot, **kw)
     assert cpu.stats.defines["OWNED_TILES"] is True and cpu.stats.defines["ZBUF_RELAXED_LOAD"] is False
     assert cpu.stats.defines["TARGET_CLWB"] is patchcl.device.adds_clwb(dev)
-    plain = patchcl.device.kernel_defines
     for relaxed in {False, patchcl.device.has_relaxed_loads(dev)}:
-        monkeypatch.setattr(patchcl.device, "kernel_defines", lambda scene, options, atomic64, cpu=False,
-                            relaxed=False, clwb=False, r=relaxed: plain(scene, options, atomic64, relaxed=r))
-        gpu = _render(teapot, **kw)
-        assert gpu.stats.defines["OWNED_TILES"] is False and gpu.stats.defines["TARGET_CLWB"] is False
+        # a device with or without OpenCL C 3.0's relaxed atomic loads
+        monkeypatch.setattr(patchcl.device, "has_relaxed_loads", lambda dev, r=relaxed: r)
+        gpu = _render(teapot, leaf_writes="atomic", **kw)
+        assert gpu.stats.defines["OWNED_TILES"] is False
         assert gpu.stats.defines["ZBUF_RELAXED_LOAD"] is relaxed
         for a, b in ((cpu.color, gpu.color), (cpu.z, gpu.z), (cpu.patch, gpu.patch), (cpu.uv, gpu.uv),
                      (cpu.normal, gpu.normal)):
@@ -258,17 +258,16 @@ def test_owned_tiles_give_the_identical_image(teapot, monkeypatch):
     of whole rows two apart or four of bands two apart) gives the frame of write_leaves' atomics,
     with bands of 1 and 3 tiles and whole rows, also with tiles as small as a leaf's box allows
     (leaf size 2.5: boxes of 3x3 samples, tiles of 4: 2,500 tiles at 200x200)."""
-    plain = patchcl.device.kernel_defines
     band = patchcl.subdivide.tile_band
     kw = dict(width=200, height=200, aovs=("uv", "normal"), leaf_size=2.5)
     for tile in (32, 4):
         tiles_x = -(-200 // tile)
         frames = {}
+        monkeypatch.setattr(patchcl.device, "SORT_TILE", tile)
         for owned, b in ((False, None), (True, 1), (True, 3), (True, tiles_x)):
-            monkeypatch.setattr(patchcl.device, "kernel_defines", lambda *a, **k: {
-                **plain(*a, **k), "OWNED_TILES": owned, "SORT_TILE": tile})
             monkeypatch.setattr(patchcl.subdivide, "tile_band", lambda *a: b or band(*a))
-            frames[b] = r = _render(teapot, **kw)
+            frames[b] = r = _render(teapot, leaf_writes="owned" if owned else "atomic", **kw)
+            assert r.stats.defines["SORT_TILE"] == tile
             assert ("commit" in r.stats.launches) is not owned
             if owned:
                 assert r.stats.launches["write_tiles"] == (2 if b == tiles_x else 4)
@@ -293,12 +292,10 @@ def test_owned_tiles_never_read_keys_left_from_an_earlier_frame(teapot, monkeypa
     scene = patchcl.scene_from_dict(scene_dict(
         np.concatenate([teapot.patches, ground[None]]), width=157, height=93, eye=(3.6, -10.2, 5.7),
         look_at=(0.2, 0.0, 1.4), up=(0.0, 0.0, 1.0), fov_y=35.0, near=1.0))
-    plain = patchcl.device.kernel_defines
     kw = dict(aovs=("uv", "normal"))
     frames = {}
     for owned in (False, True, True):
-        monkeypatch.setattr(patchcl.device, "kernel_defines", lambda *a, o=owned, **k: {**plain(*a, **k), "OWNED_TILES": o})
-        r = frames[owned] = _render(scene, **kw)
+        r = frames[owned] = _render(scene, leaf_writes="owned" if owned else "atomic", **kw)
         assert r.stats.defines["OWNED_TILES"] == owned
         assert r.alpha[-1].all() and r.alpha[:, -1].all()   # the last row and column are written
         for name in ("color", "z", "normal", "patch", "uv"):
@@ -337,10 +334,8 @@ def test_covered_pixels_are_counted_on_the_device(teapot, monkeypatch):
     """RenderStats.covered_pixels (each sample counted where a leaf first writes it: write_tiles'
     plain keys, write_leaves' atom_min and the two-pass z-buffer's 32-bit atomic_min) against the
     alpha plane."""
-    plain = patchcl.device.kernel_defines
     for owned, zbuffer in ((True, "atomic64"), (False, "atomic64"), (False, "two-pass"), (True, "two-pass")):
-        monkeypatch.setattr(patchcl.device, "kernel_defines", lambda *a, o=owned, **k: {**plain(*a, **k), "OWNED_TILES": o})
-        r = _render(teapot, width=150, height=110, zbuffer=zbuffer)
+        r = _render(teapot, width=150, height=110, zbuffer=zbuffer, leaf_writes="owned" if owned else "atomic")
         assert r.stats.covered_pixels == np.count_nonzero(r.alpha) > 2000, (owned, zbuffer)
 
 
@@ -407,10 +402,9 @@ def test_leaf_buckets_match_a_numpy_sort(teapot):
 def test_tiny_budget_gives_the_identical_image(teapot, monkeypatch, owned, budget_mib):
     """Both ways of writing leaves (write_tiles, CPUs; write_leaves and commit in pieces, GPUs),
     with a worklist budget that forces many chunks and several sorts of the leaf list."""
-    plain = patchcl.device.kernel_defines
-    monkeypatch.setattr(patchcl.device, "kernel_defines", lambda *a, **kw: {**plain(*a, **kw), "OWNED_TILES": owned})
-    big = _render(teapot, width=200, height=200, aovs=("uv",))
-    small = _render(teapot, width=200, height=200, aovs=("uv",), budget_mib=budget_mib)
+    writes = "owned" if owned else "atomic"
+    big = _render(teapot, width=200, height=200, aovs=("uv",), leaf_writes=writes)
+    small = _render(teapot, width=200, height=200, aovs=("uv",), budget_mib=budget_mib, leaf_writes=writes)
     assert ("write_tiles" in small.stats.launches) is owned and ("commit" in small.stats.launches) is not owned
     assert small.stats.chunks > 3 * len(small.stats.items_per_level)
     assert small.stats.leaf_sorts > 1 == big.stats.leaf_sorts   # the leaf list filled up and was written in parts

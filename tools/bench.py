@@ -6,7 +6,7 @@
 """
 import sys
 
-from patchcl.bench import main
+from patchcl.cli import main
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(main(["bench", *sys.argv[1:]]))

@@ -127,28 +127,27 @@ def lights_scene():
     return patchcl.scene_from_dict(d, path=str(TEAPOT))
 
 
-# Cases run with other defines than Oclgrind's device gets (it counts as a CPU): name -> (case,
-# defines). The -gpu ones with what GPUs get: atomic leaf writes with commit (OWNED_TILES 0); tiles: write_tiles with tiles of 4 samples (leaf boxes of
-# at most 3), 16 of them at 16x16, so that the race check sees work-items of one launch side by side.
-DEFINE_CASES = {"teapot-gpu": ("teapot", {"OWNED_TILES": False}),
-                "chunked-gpu": ("chunked", {"OWNED_TILES": False}),
-                "refine-gpu": ("refine-leaf", {"OWNED_TILES": False}),
-                "tiles": ("refine-leaf", {"SORT_TILE": 4})}
+# Cases run otherwise than Oclgrind's device (it counts as a CPU) gets them: name -> (case, options,
+# SORT_TILE). The -gpu ones as GPUs get them: atomic leaf writes with commit (leaf_writes 'atomic');
+# tiles: write_tiles with tiles of 4 samples (leaf boxes of at most 3), 16 of them at 16x16, so that
+# the race check sees work-items of one launch side by side.
+VARIANT_CASES = {"teapot-gpu": ("teapot", {"leaf_writes": "atomic"}, None),
+                 "chunked-gpu": ("chunked", {"leaf_writes": "atomic"}, None),
+                 "refine-gpu": ("refine-leaf", {"leaf_writes": "atomic"}, None),
+                 "tiles": ("refine-leaf", {}, 4)}
 
 
 def render_case(name, device=None):
     from patchcl import device as devmod
-    base, overrides = DEFINE_CASES.get(name, (name, None))
+    base, extra, tile = VARIANT_CASES.get(name, (name, {}, None))
     make, kw = cases()[base]
-    kw = {"budget_mib": BUDGET_MIB, **kw}
-    if overrides is None:
-        return patchcl.render(make(), patchcl.RenderOptions(device=device, **kw))
-    plain = devmod.kernel_defines
-    devmod.kernel_defines = lambda *a, **k: {**plain(*a, **k), **overrides}
+    kw = {"budget_mib": BUDGET_MIB, **kw, **extra}
+    plain = devmod.SORT_TILE
+    devmod.SORT_TILE = tile or plain
     try:
         return patchcl.render(make(), patchcl.RenderOptions(device=device, **kw))
     finally:
-        devmod.kernel_defines = plain
+        devmod.SORT_TILE = plain
 
 
 def quiet_pyopencl_probe():
@@ -184,7 +183,7 @@ def selftest():
 def main(names):
     if os.environ.get("OCLGRIND_CHECK_API"):
         quiet_pyopencl_probe()
-    table = {**cases(), **dict.fromkeys(DEFINE_CASES)}
+    table = {**cases(), **dict.fromkeys(VARIANT_CASES)}
     unknown = [n for n in names if n not in table and n not in ("layout", "selftest")]
     if unknown:
         sys.exit(f"oclgrind_scenes.py: unknown case(s) {', '.join(unknown)} (known: layout {' '.join(table)})")
