@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import pyopencl as cl
 
+from .bezier import REFINE_TOL, SORT_TILE, STALL_LEVEL  # noqa: F401 (kernel_defines passes them)
 from .options import SUBDIVISION_FORMS
 from .records import expected_layout
 
@@ -30,18 +31,6 @@ PROGRAM_DEFINES = {
     "sample": ("LEAF_SAMPLES", "ZBUF_ATOMIC64", "TARGET_CLWB"),
     "shade": ("REFINE", "TARGET_CLWB", "SORT_TILE", "ZBUF_ATOMIC64", "N_DISTANT", "N_POINT", "HAS_SPECULAR", "SPECULAR_POWER", "SPECULAR_CUTOFF", "TWO_SIDED", "AOV_NORMAL", "AOV_UV"),
 }
-
-
-# From this subdivision level on, bound_split.cl checks that bounds still shrink (see there); the
-# teapot at 4096x4096 needs 23 levels, so normal scenes never pay for the check.
-STALL_LEVEL = 24
-
-# The leaf list is sorted by screen tiles of this side (kernels/bound_split.cl: leaf_key); write_tiles
-# needs a leaf's box, at most options.MAX_LEAF_SIZE + 1 = 17 samples a side, to fit in one.
-SORT_TILE = 32
-
-# With refine on, a sample is a hit where Newton's residual is at most this many samples.
-REFINE_TOL = 1e-3
 
 
 class DeviceError(RuntimeError):

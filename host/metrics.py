@@ -65,6 +65,8 @@ import math
 import numpy as np
 import OpenImageIO as oiio
 
+from .bezier import bernstein
+
 DEPTH_JUMP = 0.05   # relative depth step between 4-neighbours that makes an occluding contour
 PSNR_PEAK = 1.0     # the peak of PSNR: linear colour with white = 1
 
@@ -110,15 +112,10 @@ def dilate8(mask):
     return out
 
 
-def _bernstein(t):
-    s = 1.0 - t
-    return np.stack([s**3, 3 * t * s * s, 3 * t * t * s, t**3], -1)
-
-
 def evaluate(patches, patch, u, v):
     """(N, 3) P(u, v) of patches[patch], float64."""
     c = np.asarray(patches, dtype=np.float64)[patch]
-    return np.einsum("ni,nj,nijc->nc", _bernstein(u), _bernstein(v), c)
+    return np.einsum("ni,nj,nijc->nc", bernstein(u), bernstein(v), c)
 
 
 def project(view, points):

@@ -58,3 +58,32 @@ def item_hash(patch, u0, v0, levels):
         h = _fmix32(h ^ (u32(v0) * np.uint32(0x85EBCA77)))
         h = _fmix32(h ^ (u32(u0) * np.uint32(0xC2B2AE3D)))
         return _fmix32(h ^ (u32(patch) * np.uint32(0x27D4EB2F)))
+
+
+# The first launch starts from patches split uniformly on the device into 4^L subpatches each, as
+# many levels L (at most MAX_ROOT_LEVEL) as keep the roots within ROOT_ITEMS and one per
+# ROOT_SAMPLES samples: the first levels of a small scene then cost one launch and one host round
+# trip instead of one each (a host round trip between chunks is about 0.4 ms on PoCL).
+ROOT_ITEMS = 2048
+ROOT_SAMPLES = 64
+MAX_ROOT_LEVEL = 3
+
+
+def root_level(n_patches, max_level, samples):
+    """L: each patch starts as its 2^L x 2^L subpatches."""
+    most = min(ROOT_ITEMS, samples // ROOT_SAMPLES)
+    level = 0
+    while level < min(MAX_ROOT_LEVEL, max_level) and n_patches * 4 ** (level + 1) <= most:
+        level += 1
+    return level
+
+
+def root_items(n_patches, level):
+    """The roots: (patch, u0, v0, levels) of each patch's 2^L x 2^L subpatches, patch by patch."""
+    side = 2**level
+    roots = np.zeros(n_patches * side * side, dtype=WORK_ITEM)
+    roots["patch"] = np.repeat(np.arange(n_patches, dtype=np.uint32), side * side)
+    roots["u0"] = np.tile(np.repeat(np.arange(side, dtype=np.uint32), side), n_patches)
+    roots["v0"] = np.tile(np.arange(side, dtype=np.uint32), side * n_patches)
+    roots["levels"] = level | (level << 8)
+    return roots

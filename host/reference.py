@@ -10,10 +10,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from .camera import make_view
-from .device import REFINE_TOL, STALL_LEVEL
+from .bezier import REFINE_TOL, STALL_LEVEL, bernstein, bernstein2, bernstein_d
 from .patches import clip_xyw, front_bound, make_pieces
-from .records import STAT_NAMES, item_hash
-from .subdivide import root_items, root_level
+from .records import STAT_NAMES, item_hash, root_items, root_level
 
 
 def restriction_matrices(a, b):
@@ -81,8 +80,8 @@ class ReferenceFrame:
 
 def _bicubic(c, s, t):
     """Values and partials (f, f_s, f_t) of bicubic components c (N, 16) at (s, t) (N,)."""
-    Bs, Bt = _bernstein(s), _bernstein(t)
-    Ds, Dt = _bernstein_d(s), _bernstein_d(t)
+    Bs, Bt = bernstein(s), bernstein(t)
+    Ds, Dt = bernstein_d(s), bernstein_d(t)
     c = c.reshape(-1, 4, 4)
     return (np.einsum("ni,nj,nij->n", Bs, Bt, c), np.einsum("ni,nj,nij->n", Ds, Bt, c),
             np.einsum("ni,nj,nij->n", Bs, Dt, c))
@@ -314,25 +313,10 @@ def subdivide(scene, width, height, max_level=30, max_eye_splits=48, leaf_size=N
     return frame
 
 
-def _bernstein(t):
-    s = 1 - t
-    return np.stack([s**3, 3 * t * s * s, 3 * t * t * s, t**3], -1)
-
-
-def _bernstein_d(t):
-    s = 1 - t
-    return np.stack([-3 * s * s, 3 * s * (s - 2 * t), 3 * t * (2 * s - t), 3 * t * t], -1)
-
-
-def _bernstein2(t):
-    s = 1 - t
-    return np.stack([s * s, 2 * t * s, t * t], -1)
-
-
 def evaluate_jet(ctrl, u, v):
     """Position and derivatives of patches ctrl (N, 4, 4, 3) at (u, v) (N,): dict of (N, 3),
     derivatives from the difference nets (bezier.h: evaluate_jet)."""
-    Bu, Bv, Du, Dv = _bernstein(u), _bernstein(v), _bernstein2(u), _bernstein2(v)
+    Bu, Bv, Du, Dv = bernstein(u), bernstein(v), bernstein2(u), bernstein2(v)
     Eu, Ev = np.stack([1 - u, u], -1), np.stack([1 - v, v], -1)
     d_u = np.diff(ctrl, axis=1)
     d_v = np.diff(ctrl, axis=2)

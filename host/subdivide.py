@@ -31,7 +31,7 @@ import numpy as np
 import pyopencl as cl
 
 from .device import leaf_samples, scratch_buffer, set_args
-from .records import EXTRA_STATS, LEAF_RECORD, LEAF_SLOT, STAT_NAMES, WORK_ITEM
+from .records import EXTRA_STATS, LEAF_RECORD, LEAF_SLOT, STAT_NAMES, WORK_ITEM, root_items, root_level
 
 PROGRESS_SECONDS = 0.5  # --progress prints at most this often
 MIN_BUDGET_ITEMS = 4096  # the smallest pool worth launching kernels for
@@ -82,33 +82,6 @@ def _round_up(n, m):
     return (n + m - 1) // m * m
 
 
-# The first launch starts from patches split uniformly on the device into 4^L subpatches each, as
-# many levels L (at most MAX_ROOT_LEVEL) as keep the roots within ROOT_ITEMS and one per
-# ROOT_SAMPLES samples: the first levels of a small scene then cost one launch and one host round
-# trip instead of one each (a host round trip between chunks is about 0.4 ms on PoCL).
-ROOT_ITEMS = 2048
-ROOT_SAMPLES = 64
-MAX_ROOT_LEVEL = 3
-
-
-def root_level(n_patches, max_level, samples):
-    """L: each patch starts as its 2^L x 2^L subpatches."""
-    most = min(ROOT_ITEMS, samples // ROOT_SAMPLES)
-    level = 0
-    while level < min(MAX_ROOT_LEVEL, max_level) and n_patches * 4 ** (level + 1) <= most:
-        level += 1
-    return level
-
-
-def root_items(n_patches, level):
-    """The roots: (patch, u0, v0, levels) of each patch's 2^L x 2^L subpatches, patch by patch."""
-    side = 2**level
-    roots = np.zeros(n_patches * side * side, dtype=WORK_ITEM)
-    roots["patch"] = np.repeat(np.arange(n_patches, dtype=np.uint32), side * side)
-    roots["u0"] = np.tile(np.repeat(np.arange(side, dtype=np.uint32), side), n_patches)
-    roots["v0"] = np.tile(np.arange(side, dtype=np.uint32), side * n_patches)
-    roots["levels"] = level | (level << 8)
-    return roots
 
 
 def tile_band(tiles_x, tiles_y, compute_units):

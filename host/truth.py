@@ -47,6 +47,7 @@ import time
 
 import numpy as np
 
+from .bezier import bernstein, bernstein_d
 from .camera import make_view
 from .reference import shade
 
@@ -87,10 +88,7 @@ def raster_control_points(patches, view):
 
 def _bernstein(t):
     """Cubic Bernstein values and derivatives at t (N,): two (N, 4) arrays."""
-    s = 1.0 - t
-    b = np.stack([s**3, 3 * t * s * s, 3 * t * t * s, t**3], -1)
-    d = np.stack([-3 * s * s, 3 * s * s - 6 * t * s, 6 * t * s - 3 * t * t, 3 * t * t], -1)
-    return b, d
+    return bernstein(t), bernstein_d(t)
 
 
 def _jet(ctrl, u, v):

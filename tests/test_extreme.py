@@ -18,8 +18,7 @@ Accuracy, where a reference is defined:
   the sample's position in the leaf is found to ~1e-5 pixel, and at grazing angles the depth
   changes by up to 1 relative per pixel);
 - against analytic answers (flat patches, planes, the parabolic sheet, Newton inversion in float64)
-  and the exact ray cast `patchcl.truth.cast` (`test_against_truth`; skipped with the reason where
-  that module does not import): coverage mismatches only on the boundary of the true set; depth
+  and the exact ray cast `patchcl.truth.cast` (`test_against_truth`): coverage mismatches only on the boundary of the true set; depth
   within `_slack` of the true depth: 2 pixels' change of it for Catmull's leaves (a leaf's bound
   holds one sample, so inside the frame it is under 2 pixels wide, and its centre's depth is
   written), 0.01 pixel's change with refinement; plus the relative float32 term above. The frame's
@@ -44,6 +43,7 @@ import numpy as np
 import pytest
 
 import patchcl
+from patchcl import truth
 from patchcl import reference
 from conftest import ROOT, TEAPOT
 
@@ -131,7 +131,7 @@ def _check_frame(r):
         assert np.all((r.uv[hit] >= 0) & (r.uv[hit] <= 1))
     assert r.stats.peak_worklist_bytes <= r.stats.budget_bytes
     assert r.stats.counts["overflow"] == 0
-    if hasattr(r.stats, "max_error_px") and _refined(r):   # Catmull's leaves: test_catmull_error_bound
+    if _refined(r):   # Catmull's leaves: test_catmull_error_bound
         assert r.stats.max_error_px <= r.stats.error_bound_px
 
 
@@ -741,7 +741,7 @@ def test_cli_refuses_with_status_2_and_one_line(tmp_path, name, message):
 
 
 # --------------------------------------------------------------------------------------------
-# Against the exact ray cast (patchcl.truth), where it is available.
+# Against the exact ray cast (patchcl.truth).
 
 # The ray cast takes 0.1-1.5 s on these (2 cores), 1-4 s on the slow ones. The degenerate patches
 # (case 2) are left out: their true hits are the samples exactly on a line (measure zero), which
@@ -755,7 +755,6 @@ _TRUTH = {}
 
 
 def _truth(name, scene, width, height):
-    truth = pytest.importorskip("patchcl.truth", reason="patchcl.truth (the exact ray cast) is not there yet")
     if name not in _TRUTH:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)

@@ -68,11 +68,40 @@ def test_all_forms_agree_in_float64_along_24_levels():
         assert np.abs(c["restriction"] - c["casteljau"]).max() <= 1e-12 * size
 
 
+_ROWS_KERNEL = """
+#include "bezier.h"
+__kernel void rows(__global const float* a, __global const float* b, __global float* out)
+{
+    int i = get_global_id(0);
+    mat4 S = restriction_rows(a[i], b[i]);
+    vstore4(S.r0, 4 * i, out); vstore4(S.r1, 4 * i + 1, out);
+    vstore4(S.r2, 4 * i + 2, out); vstore4(S.r3, 4 * i + 3, out);
+}
+"""
+
+
 def test_restriction_matrix_is_the_kernels():
-    a = np.array([0.0, 0.25, 3 / 8, 0.5])
-    b = np.array([1.0, 0.5, 7 / 16, 0.5 + 2.0**-20])
-    np.testing.assert_allclose(se.restriction_matrix(a, b, np.float64), reference.restriction_matrices(a, b),
-                               rtol=0, atol=1e-15)
+    """bezier.h's restriction_rows, run on the device, against the float64 blossoms of
+    host/reference.py (to float32 rounding: a few units in the last place of 1), and the float32
+    twin that tools/subdiv_error.py measures against the same reference."""
+    import pyopencl as cl
+    from patchcl import device as devmod
+    a = np.array([0.0, 0.25, 3 / 8, 0.5, 0.1, 0.7], dtype=np.float32)
+    b = np.array([1.0, 0.5, 7 / 16, 0.5 + 2.0**-20, 0.3, 0.71], dtype=np.float32)
+    ctx, queue = devmod.context_for(devmod.select_device(None))
+    prog = cl.Program(ctx, _ROWS_KERNEL).build(options=["-I", str(devmod.kernel_dir())])
+    mf = cl.mem_flags
+    a_g = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=a)
+    b_g = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=b)
+    out = np.empty((len(a), 4, 4), np.float32)
+    out_g = cl.Buffer(ctx, mf.WRITE_ONLY, out.nbytes)
+    prog.rows(queue, (len(a),), None, a_g, b_g, out_g)
+    cl.enqueue_copy(queue, out, out_g)
+    want = reference.restriction_matrices(a.astype(np.float64), b.astype(np.float64))
+    np.testing.assert_allclose(out, want, rtol=0, atol=4 * 2.0**-24)
+    np.testing.assert_allclose(np.linalg.norm(want.sum(-1) - 1.0), 0.0, atol=1e-12)   # rows of blossoms sum to 1
+    np.testing.assert_allclose(se.restriction_matrix(a.astype(np.float64), b.astype(np.float64), np.float64),
+                               want, rtol=0, atol=1e-15)
     assert se.restriction_matrix(a, b, np.float32).dtype == np.float32
 
 
