@@ -28,8 +28,7 @@ class View:
         return self.raster_from_camera @ self.camera_from_world
 
 
-# 3-vectors as Python floats: a dozen numpy calls on 3 elements took about 1 ms of each frame
-# right after a render (cold caches), these 0.02 ms.
+# 3-vectors as Python floats: numpy calls on 3 elements are slow right after a render (cold caches).
 def _unit(v):
     m = max(abs(c) for c in v)
     v = [c / m for c in v]  # scaled first, so that tiny or huge vectors normalise too

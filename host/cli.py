@@ -22,7 +22,7 @@ def build_parser():
     parser.add_argument("--version", action="version", version=f"patchcl {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     r = sub.add_parser("render", help="render a scene to an image",
-                       description="Render a scene file (JSON, see the README) to an image. The output's "
+                       description="Render a scene file (JSON: docs/scene-format.md) to an image. The output's "
                                    "extension picks the format: .png .tif .jpg (8-bit sRGB) or .exr "
                                    "(float linear: R G B A Z and the --aov channels).")
     r.add_argument("scene", help="scene file (.json)")

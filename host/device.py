@@ -39,14 +39,14 @@ class DeviceError(RuntimeError):
 
 @functools.lru_cache(maxsize=None)
 def kernel_dir():
-    """The folder of the kernel sources (importlib.resources: 0.1 ms a call, so asked once)."""
+    """The folder of the kernel sources (importlib.resources is slow: asked once)."""
     return Path(str(importlib.resources.files("patchcl.kernels")))
 
 
 @functools.lru_cache(maxsize=None)
 def list_devices():
     """((platform index, device index, platform, device), ...) of every OpenCL device present,
-    found once per process (enumerating them took 0.1 ms of every render)."""
+    found once per process (enumerating them is slow)."""
     try:
         platforms = cl.get_platforms()
     except cl.Error:
@@ -97,7 +97,7 @@ _described = {}
 
 
 def describe(dev):
-    """The device's name, platform and version (cached: the queries took 0.09 ms on PoCL)."""
+    """The device's name, platform and version (cached: the queries are slow on PoCL)."""
     text = _described.get(dev.int_ptr)
     if text is None:
         text = _described[dev.int_ptr] = f"{dev.name.strip()} ({dev.platform.name.strip()}, {dev.version.strip()})"
@@ -221,8 +221,7 @@ def get_kernels(ctx, name, defines):
 
 def launch(queue, kernel, global_size, local_size, *args):
     """Enqueue kernel(*args) on global_size x local_size work-items; returns its event. The same
-    as pyopencl's kernel(queue, ...) call, which costs about 0.25 ms of host time per launch on
-    PoCL (against 0.02 ms here): at 512x512 that was a sixth of the frame."""
+    as pyopencl's kernel(queue, ...) call, without its per-launch host overhead (docs/experiments.md)."""
     set_args(kernel, *args)
     return cl.enqueue_nd_range_kernel(queue, kernel, global_size, local_size)
 
@@ -233,10 +232,9 @@ _typed = {}   # id(kernel) -> the kernel, whose scalar argument types are declar
 def set_args(kernel, *args):
     """kernel.set_args(*args), with the kernel's scalar argument types declared at its first call:
     those of the numpy scalars given, and raw bytes for numpy arrays (vector values such as
-    float4); buffers stay untyped. pyopencl then packs the scalars itself, 1.5 us for
-    bound_split's 14 arguments against 110 us through its generic path (about 12 us a scalar or
-    vector on PoCL; some 0.7 ms of every frame). Each kernel must get the same kinds of values at
-    the same places every call."""
+    float4); buffers stay untyped. pyopencl then packs the scalars itself, far faster than its
+    generic path (docs/experiments.md). Each kernel must get the same kinds of values at the same
+    places every call."""
     if id(kernel) not in _typed:
         kernel.set_scalar_arg_dtypes([a.dtype if isinstance(a, np.generic) else
                                       np.dtype((np.void, a.nbytes)) if isinstance(a, np.ndarray) else None

@@ -3,9 +3,9 @@
 The need is estimated before anything large is allocated, from the image size, the options and the
 device (on a device that shares the host's memory, PoCL, the device buffers are host memory too);
 the estimate is an upper bound of the peak, per term below (tests/test_reliability.py checks it
-against the measured peak). What the process can have is the least of the machine's available memory, its memory
-cgroup's limit less what the cgroup uses (containers, batch schedulers) and the address-space and
-data limits (ulimit -v, ulimit -d) less what the process has mapped.
+against the measured peak). What the process can have is the least of the machine's available
+memory, its memory cgroup's limit less what the cgroup uses (containers, batch schedulers) and the
+address-space and data limits (ulimit -v, ulimit -d) less what the process has mapped.
 """
 import functools
 import os

@@ -91,7 +91,7 @@ def make_pieces(patches, view, samples_per_axis=1):
     ws, hs = view.width * samples_per_axis, view.height * samples_per_axis
     limit = max(PIECE_RATIO, 2.0 * max(ws, hs))
     near = view.near
-    # The usual case first, in a few array operations (the loop below took 0.8 ms of each frame):
+    # The usual case first, in a few array operations (the Python loop below is slow):
     # every control point in front of the near plane and every net's box on screen and resolved.
     xyw = clip_xyw(ctrl, view, samples_per_axis)
     wmin = xyw[..., 2].min(1) if len(ctrl) else None

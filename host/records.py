@@ -63,7 +63,7 @@ def item_hash(patch, u0, v0, levels):
 # The first launch starts from patches split uniformly on the device into 4^L subpatches each, as
 # many levels L (at most MAX_ROOT_LEVEL) as keep the roots within ROOT_ITEMS and one per
 # ROOT_SAMPLES samples: the first levels of a small scene then cost one launch and one host round
-# trip instead of one each (a host round trip between chunks is about 0.4 ms on PoCL).
+# trip instead of one each.
 ROOT_ITEMS = 2048
 ROOT_SAMPLES = 64
 MAX_ROOT_LEVEL = 3

@@ -88,8 +88,7 @@ def tile_band(tiles_x, tiles_y, compute_units):
     """Tiles a write_tiles work-item takes along its row: whole rows (two launches, even rows then
     odd) while a launch still has WRITE_TILES_PER_UNIT work-items per compute unit, else bands of
     the row, in four launches (even bands, odd bands). Consecutive tiles of a row share the keys
-    and output lines their leaves reach across: at 1024x1024 on 2 cores the leaf writes took 0.87x
-    the time in whole rows against a tile a work-item (bands of 4 tiles: 0.94x)."""
+    and output lines their leaves reach across, so whole rows are preferred (docs/experiments.md)."""
     rows = -(-tiles_y // 2)
     per_row = -(-WRITE_TILES_PER_UNIT * compute_units // rows)   # work-items a row must give a launch
     bands = 1 if per_row <= 1 else 2 * per_row
@@ -306,7 +305,7 @@ def subdivide(queue, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf_g,
     next_report = time.monotonic()
     # (offset, count, level); the last one ends at the pool top. A chunk's children go on top of it
     # and the chunk's place stays a hole below them until the pool would overflow; then every
-    # segment moves down (compact). A copy per chunk cost about 0.15 ms of idle device.
+    # segment moves down (compact): not a copy, and idle device, per chunk.
     segments = [(0, n_roots, 0)]
     while segments:
         off, n, level = segments.pop()

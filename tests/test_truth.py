@@ -1,6 +1,6 @@
 """patchcl.truth (exact float64 ray casting) against closed-form answers, independent of the renderer.
 
-The rays are rebuilt here from the README's conventions (not from patchcl.camera): the ray through
+The rays are rebuilt here from the conventions (docs/architecture.md) (not from patchcl.camera): the ray through
 raster (sx, sy) is eye + Z d with d = forward + (sx - W/2)/f right - (sy - H/2)/f up, so that the
 parameter Z is the depth. Surfaces: planes (bilinear patches with coplanar corners) and the
 paraboloid z = x^2 + y^2 over a bilinear (x, y) map, which a bicubic patch holds exactly (degree

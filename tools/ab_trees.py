@@ -1,8 +1,8 @@
 #!/usr/bin/env python3
 """Side-by-side timing of two patchcl source trees in one process: the installed patchcl (A) and
 the tree at OTHER (B, e.g. a `git worktree add /tmp/base HEAD~3`), rendering the same scene in
-alternating order, frame by frame. This machine's speed drifts by up to 1.5x from minute to minute,
-so only such ratios mean anything; each step in README "Speed" was judged this way.
+alternating order, frame by frame. Machine speed drifts from minute to minute, so only such
+side-by-side ratios mean anything; each step in docs/experiments.md was judged this way.
 
     python3 tools/ab_trees.py /tmp/base --size 1024 --runs 40
 
