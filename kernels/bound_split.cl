@@ -5,7 +5,8 @@
    Then the leaf list is bucketed by screen tile, front to back in each (leaf_key, bucket_*), and
    each leaf writes its samples into the z-buffer, skipping those outside its net's slabs or
    already behind a nearer key:
-   write_tiles (OWNED_TILES) a tile a work-item, write_leaves a leaf a work-item.
+   write_tiles (OWNED_TILES) a band of tiles along a row a work-item, write_leaves a leaf a
+   work-item.
 
    Compile-time constants (host/device.py: kernel_defines):
      MAX_LEVEL       uint  most halvings of the parameter range in u and in v (u0, v0 fit 32 bits)
@@ -25,9 +26,10 @@
                            0 restriction matrices (blossoms), O(1) per subpatch (the default);
                            1 de Casteljau halvings along the rectangle's integer path, O(level);
                            2 Catmull's adds and shifts along the same path, O(level).
-                           README "Numerical stability" gives the float32 error of each.
-     OWNED_TILES     0|1   1: write_tiles, one work-item per screen tile and no atomics (CPUs, where
-                           a few hundred work-items keep the cores busy); 0: write_leaves, one
+                           docs/numerical-stability.md gives the float32 error of each.
+     OWNED_TILES     0|1   1: write_tiles, one work-item per band of screen tiles along a row and
+                           no atomics (CPUs, where a few work-items per core keep the cores busy,
+                           host/subdivide.py: tile_band); 0: write_leaves, one
                            work-item per leaf with atomic z-buffer writes, and commit (GPUs)
      SORT_TILE       uint  the side of the screen tiles the leaf list is sorted by (leaf_key); at
                            least a leaf box's side, MAX_LEAF_SIZE + 1 samples (host/device.py)
@@ -102,7 +104,7 @@ inline void halve_path(float c[16], uint u0, uint lu, uint v0, uint lv)
 }
 
 /* The least and the greatest of 8 values, NaNs ignored (fmin, fmax), by halves: a chain of 3, not
-   7 (classify spent a third of its time in such chains over the 16 points of a net). 16 values
+   7 (classify's hot path, over the 16 points of a net). 16 values
    go in as two float8 halves: 512-bit vectors would slow the core's clock on some x86 CPUs. */
 inline float min8(float8 a)
 {
@@ -182,8 +184,8 @@ inline int net_folds(const float X[16], const float Y[16], const float W[16], fl
     /* A row i of cells at once, in float4 lanes j = 0..2 (lane 3 masked off): p = (i, j),
        q = (i + 1, j), r = (i, j + 1), o = (i + 1, j + 1); triangles (p, q, r) and (o, r, q).
        Triangles flat to rounding (a degenerate net, a patch seen edge-on) have no side:
-       |d| <= FOLD_FLAT |p| |a| |b|, compared in squares. (As lanes: bound_split 0.77x the time of
-       the scalar loop over the 9 cells at 1024x1024.) */
+       |d| <= FOLD_FLAT |p| |a| |b|, compared in squares. (In float4 lanes rather than a scalar
+       loop over the 9 cells: faster.) */
     int4 pos = (int4)(0), neg = (int4)(0);
     const int4 valid = (int4)(-1, -1, -1, 0);
     for (int i = 0; i < 3; ++i) {
@@ -328,7 +330,7 @@ inline void power4(float b0, float b1, float b2, float b3, float* c0, float* c1,
 }
 
 /* A net in the power basis: P[4 i + j] is the coefficient of s^i t^j (Newton evaluates it by
-   Horner's rule: 0.6x the operations of the Bernstein sums with their derivative weights). */
+   Horner's rule, fewer operations than the Bernstein sums with their derivative weights). */
 inline void power_net(const float C[16], float P[16])
 {
     float T[16];
@@ -403,8 +405,8 @@ inline lane_mask refine8(const float X[16], const float Y[16], const float W[16]
         e2 = select(e2, f * f + g * g, live);
         live &= ~last & isgreater(e2, (REFINE_STOP * REFINE_STOP) * (w * w));
         /* From the fourth point on, a lane 3/4 of the leaf outside its rectangle has missed the
-           surface (float64 on the teapot's leaves at 512x512 and 1024x1024: hits stray up to
-           0.22 outside at the third point and, once, 0.62 at the fifth; none is lost). */
+           surface (hits stray less far outside, so none is lost; docs/architecture.md,
+           "Refinement"). */
         if (n >= 3)
             live &= isless(fmax(fabs(a - 0.5f), fabs(b - 0.5f)), (lanes)1.25f);
         if (n == REFINE_ITERATIONS || !any(live)) break;
@@ -567,8 +569,8 @@ inline void write_leaf(__global const clip_patch* patch, sample_box box, work_it
     /* Early z, before anything else: the samples of the box, in row order, that do not already
        hold a key nearer than any point of the leaf (`nearest`: leaf_nearest's bits; the leaves
        arrive front to back within a tile, so most hidden ones find theirs covered). A leaf with
-       none is done without deriving its control points (a third of the teapot's leaves at
-       1024x1024). Each is listed as its column and row in the box, a byte each: no integer divisions
+       none is done without deriving its control points (common: surfaces hidden behind a
+       front). Each is listed as its column and row in the box, a byte each: no integer divisions
        later (the vector lanes scalarise them). */
     ushort cand[LEAF_SAMPLES];
     int nc = 0;
@@ -800,10 +802,10 @@ inline void children(work_item it, int cls, int along_u, work_item* a, work_item
 }
 
 /* The leaf list's sort key: the SORT_TILE x SORT_TILE tile of the screen holding the leaf's first
-   sample (row-major) in the high word, the float bits of its leaf_nearest in the low word. Front to back within a tile, so hidden leaves still find their samples covered
-   (early z), and tile by tile, so that consecutive leaves touch the same z-buffer lines: against
-   one front-to-back order over the frame, write_leaves took 0.71x and commit 0.69x at 1024x1024
-   (the frame 0.84x; tiles of 16 or 64 gained less: 0.94x, 0.95x). */
+   sample (row-major) in the high word, the float bits of its leaf_nearest in the low word. Front
+   to back within a tile, so hidden leaves still find their samples covered (early z), and tile by
+   tile, so that consecutive leaves touch the same z-buffer lines (32-sample tiles did best;
+   docs/architecture.md, "Leaves, tile by tile, front to back"). */
 inline ulong leaf_key(const float W[16], sample_box box, uint ws)
 {
     uint tile = (uint)box.j0 / SORT_TILE * ((ws + SORT_TILE - 1u) / SORT_TILE) + (uint)box.i0 / SORT_TILE;
@@ -832,8 +834,8 @@ inline int step(__global const clip_patch* patches, work_item it, uint ws, uint 
 
 /* Three levels of subdivision per launch: each work-item classifies its item and, if it splits,
    both halves, and the halves of those, so that a frame takes a third as many launches and host
-   round trips (about 0.3 ms each on PoCL; at 1024x1024 5 chunks, against 7 with two levels and 13
-   with one); the host counts the halves' and the quarters' levels from appended[2] and [3]. */
+   round trips, each of which costs a host wake-up; the host counts the halves' and the quarters'
+   levels from appended[2] and [3]. */
 __kernel void bound_split(
     __global const clip_patch* patches,  /* in: every patch, raster-homogeneous */
     __global work_item* pool,            /* in: items [first, first + count); out: children from top */
@@ -853,8 +855,7 @@ __kernel void bound_split(
     float near)
 {
     /* Counters, leaves and children gathered per work-group in local memory, then one global atomic
-       each. Against one global atomic per work-item, bound_split took 0.38x to 0.54x the time on
-       PoCL at 1024x1024 (the 2 cores contending for the counters' cache lines). The frame is the same
+       each, so cores do not contend for the counters' cache lines. The frame is the same
        whatever order the children and leaves are appended in. */
     __local uint lstats[NCLASSES];
     __local uint lchildren, lleaves, lhalves, lquarters, lbase, lleaf_base;
@@ -909,8 +910,7 @@ __kernel void bound_split(
    counts into each tile's ranges, bucket_scatter puts each leaf at its rank in its tile's range of
    tile_keys, and bucket_sort orders every range, nearest first. The leaves of tile t are then the
    low words of tile_keys[tile_start[t] .. tile_end[t]), their leaf_nearest bits the high words
-   (the host's argsort it replaces left the device idle about 2.2 ms at 1024x1024; these take
-   0.5-0.7 ms). */
+   (no host round trip, so the device does not idle during a sort). */
 __kernel void bucket_count(__global const ulong* leaf_keys, uint n, __global uint* tile_count, __global uint* rank)
 {
     uint i = get_global_id(0);
@@ -958,7 +958,7 @@ __kernel void bucket_scatter(__global const ulong* leaf_keys, uint n, __global c
 
 /* One work-item per tile: its range of tile_keys sorted (Shell sort, gaps 3h + 1: depth, then leaf
    index, so the same order whatever ranks bucket_count's atomics gave).
-   Shell sort in place since a tile holds tens to hundreds of leaves (at most 348 at 1024x1024). */
+   Shell sort in place since a tile holds tens to hundreds of leaves (docs/architecture.md). */
 __kernel void bucket_sort(__global ulong* tile_keys, __global const uint* tile_start,
                           __global const uint* tile_end, uint n_tiles)
 {
@@ -1028,8 +1028,7 @@ __kernel void write_tiles(
     if (ty >= tiles_y) return;
     leaf_counts c = {0u, 0u, 0u, 0u, 0.0f};
     /* The band's leaves are consecutive in tile_keys. The list is in the order bound_split appended
-       it, so each leaf's record is a cache miss (half of this loop's own time): on x86 it is
-       prefetched two leaves ahead. */
+       it, so each leaf's record is a cache miss: on x86 it is prefetched two leaves ahead. */
     uint k = tile_start[ty * tiles_x + b * band], end = tile_end[ty * tiles_x + min((b + 1u) * band, tiles_x) - 1u];
     for (; k < end; ++k) {
 #if NONTEMPORAL_STORES  /* clang on x86 (shading.h) */

@@ -64,8 +64,8 @@ __kernel void shade(
 /* The frame before the leaves are written (CPUs): every sample not written (the z-buffer's mask,
    zbuffer.h: ZBUF_MASK; the keys themselves are not touched) and every pixel the background; a
    work-item per run of 8 pixels of a row, in vector stores, non-temporal on x86 CPUs (shading.h:
-   STORE8). Those are weakly ordered: each work-group ends with a store fence (a work-group runs
-   on one thread; a fence a row took the clear 1.5x as long). */
+   STORE8). Those are weakly ordered: each work-group (one thread) ends with one store fence, not
+   one per row. */
 __kernel void clear_frame(
     __global ulong* zbuf,                    /* out: the z-buffer's mask (zbuffer.h: ZBUF_MASK) */
     float4 background,                       /* colour of empty pixels */

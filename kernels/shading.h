@@ -136,7 +136,7 @@ inline void write_background(const frame_outputs* o, uint s, float3 background)
 #define STORE8(v, p, aligned) vstore8((v), 0, (p))
 #endif
 
-/* Pixels s .. s + 7 background: vector stores (write_background one by one took 4x the time). */
+/* Pixels s .. s + 7 background: vector stores (not write_background per pixel). */
 inline void write_background8(const frame_outputs* o, uint s, float3 bg)
 {
     int al = (s & 7u) == 0u;  /* the planes start on pages */
@@ -192,10 +192,10 @@ inline lanes3 ray_point(const shading* sh, lanes px, lanes py, lanes z)
     return p;
 }
 
-/* rv^e for rv in (0, 1]. With SPECULAR_POWER, by squaring (a few products, relative error below
-   1.2e-7 (log2 e + 1); shade took 0.63x the time with e = 40 on the teapot), 0 where rv^e would be
-   below 2^-100 (rv at most SPECULAR_CUTOFF, so that no product is a denormal); else as
-   exp2(e log2 rv), 6x faster than powr on PoCL, relative error below 1e-7 e. */
+/* rv^e for rv in (0, 1]. With SPECULAR_POWER, by squaring (cheaper than exp2/log2; a few
+   products, relative error below 1.2e-7 (log2 e + 1)), 0 where rv^e would be below 2^-100 (rv at
+   most SPECULAR_CUTOFF, so that no product is a denormal); else exp2(e log2 rv) (cheaper than
+   powr on PoCL; relative error below 1e-7 e). */
 inline lanes specular_power(lanes rv, float e)
 {
 #if SPECULAR_POWER

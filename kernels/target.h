@@ -8,11 +8,11 @@
                       library for AVX-512 CPUs (the pip wheel's) is built for skylake-avx512, which
                       has CLWB; LLVM 14 leaves it out of some CPUs that have it (rocketlake), and it
                       inlines no function into one lacking the callee's features. Without it every
-                      builtin (fmax, fabs, select, the atomics) is a call, and PoCL vectorises no
-                      loop over work-items that holds a call: on this 2-core machine the frame took
-                      0.84x the time with it at 1024x1024 (bound_split 0.71x, shade 0.67x). The
-                      host sets it for PoCL CPU devices only, where the CPU has CLWB, so no
-                      instruction the CPU lacks can appear. */
+                      builtin (fmax, fabs, select, the atomics) stays a call, and PoCL vectorises
+                      no loop over work-items that holds a call, so the kernels run much slower
+                      (docs/architecture.md, "PoCL's builtins"). The host sets it for PoCL CPU
+                      devices only, where the CPU has CLWB, so no instruction the CPU lacks can
+                      appear. */
 #ifndef PATCHCL_TARGET_H
 #define PATCHCL_TARGET_H
 #if TARGET_CLWB

@@ -27,8 +27,7 @@
 
 /* Where sample (i, j) of a grid tiles_x SORT_TILE-sample tiles wide lives (scalars or vectors):
    tile by tile, row-major within and between tiles, so that a tile's keys and records are
-   contiguous (write_tiles takes one tile at a time). The host pads the buffers to whole tiles.
-   Against row-major keys and records, write_tiles took 0.90x the time at 1024x1024 and 512x512. */
+   contiguous (write_tiles takes one tile at a time). The host pads the buffers to whole tiles. */
 #define ZBUF_INDEX(i, j, tiles_x) \
     (((j) / SORT_TILE * (tiles_x) + (i) / SORT_TILE) * (SORT_TILE * SORT_TILE) + (j) % SORT_TILE * SORT_TILE + (i) % SORT_TILE)
 
@@ -43,8 +42,8 @@ inline ulong zkey(uint depth_bits, uint payload)
    tile's row (word ZBUF_INDEX / ZBUF_MASK_RUN, bit ZBUF_INDEX % ZBUF_MASK_RUN: no word is shared
    by two tiles, so by two owners), a bit set once the sample's key is written in this frame. The
    clear writes only the mask (1/64 of the keys), and a key whose bit is clear is empty whatever
-   it holds and is never read: at 1024x1024 the clear took 0.75x the time and the leaf writes
-   listed their boxes without waiting on keys (host/render.py allocates the mask). */
+   it holds and is never read, so the clear writes 1/64 of the bytes and a leaf lists a box's
+   unwritten runs without reading their keys (host/render.py allocates the mask). */
 #define ZBUF_MASK_RUN (SORT_TILE < 32 ? SORT_TILE : 32)
 #define ZBUF_MASK(zbuf, ws, hs) \
     ((__global uint*)((zbuf) + (size_t)(((ws) + SORT_TILE - 1u) / SORT_TILE) * (((hs) + SORT_TILE - 1u) / SORT_TILE) \
@@ -87,8 +86,7 @@ inline int zbuffer_write(__global ulong* zbuf, uint s, uint depth_bits, uint pay
 /* The depth bits of sample s's key, read atomically (other work-items write the z-buffer
    meanwhile): with ZBUF_RELAXED_LOAD (OpenCL C 3.0 with device-scope atomics, the program built
    with -cl-std=CL3.0) a relaxed atomic load, a plain load on x86; else an OR of nothing, which
-   compilers turn into a fence and a load (early z took 0.84x the time of write_leaves with the
-   load against the OR on PoCL, 1024x1024). */
+   compilers turn into a fence and a load (slower; hence the relaxed load where available). */
 inline uint zbuffer_depth_bits(__global ulong* zbuf, uint s)
 {
 #if OWNED_TILES
@@ -108,8 +106,8 @@ inline uint zbuffer_depth_bits(__global ulong* zbuf, uint s)
 
 /* A subpatch's parameter rectangle on its patch, [u0, u0 + su] x [v0, v0 + sv], and the hit record
    of its point (s, t) ([0, 1]^2 is the subpatch) with the normal n. u = (u0 + s) 2^-lu from two
-   exact terms, rounded once (a product with a power of two is ldexp's result; PoCL's ldexp is a
-   call: commit took 2.1x as long with it per sample at 1024x1024). */
+   exact terms, rounded once (a product with a power of two, not ldexp, which PoCL compiles to a
+   call). */
 typedef struct { float u0, v0, su, sv; } item_rect;
 
 inline item_rect rect_of(work_item it)
