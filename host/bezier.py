@@ -16,6 +16,14 @@ SORT_TILE = 32
 # With refine on, a sample is a hit where Newton's residual is at most this many samples.
 REFINE_TOL = 1e-3
 
+# kernels/bound_split.cl's leaf test and Newton (documented at their use there).
+FOLD_FLAT = 1e-5          # net_folds: a net triangle this flat (of its edges' product) has no side
+PINCH = 1.0 / 64          # net_pinched: a boundary curve this short against the bound is pinched
+EDGE_TOL = 1e-5           # a root this far (of the leaf) outside its rectangle is still its own
+REFINE_ITERATIONS = 12    # refine8: most Newton steps
+# write_leaf: the 8 starts (s, t) of Newton for a sample of a folding leaf (lane 0 keeps the linear start)
+FOLD_STARTS = ((0.0, 0.5, 0.1, 0.9, 0.1, 0.9, 0.5, 0.5), (0.0, 0.5, 0.1, 0.1, 0.9, 0.9, 0.1, 0.9))
+
 
 def bernstein(t):
     """The cubic Bernstein basis at t (N,): (N, 4)."""

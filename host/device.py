@@ -15,7 +15,8 @@ from pathlib import Path
 import numpy as np
 import pyopencl as cl
 
-from .bezier import REFINE_TOL, SORT_TILE, STALL_LEVEL  # noqa: F401 (kernel_defines passes them)
+from .bezier import (EDGE_TOL, FOLD_FLAT, FOLD_STARTS, PINCH, REFINE_ITERATIONS, REFINE_TOL, SORT_TILE,
+                     STALL_LEVEL)
 from .options import SUBDIVISION_FORMS
 from .records import expected_layout
 
@@ -25,7 +26,7 @@ POCL_PLATFORM = "Portable Computing Language"
 PROGRAM_DEFINES = {
     "layout": (),
     "bound_split": ("MAX_LEVEL", "MAX_EYE_SPLITS", "STALL_LEVEL", "LEAF_SIZE", "LEAF_CATMULL", "LEAF_SAMPLES", "REFINE",
-                    "REFINE_TOL", "SUBDIVISION", "ZBUF_ATOMIC64", "ZBUF_RELAXED_LOAD", "TARGET_CLWB", "OWNED_TILES", "SORT_TILE",
+                    "REFINE_TOL", "REFINE_ITERATIONS", "EDGE_TOL", "FOLD_FLAT", "PINCH", "FOLD_STARTS_S", "FOLD_STARTS_T", "SUBDIVISION", "ZBUF_ATOMIC64", "ZBUF_RELAXED_LOAD", "TARGET_CLWB", "OWNED_TILES", "SORT_TILE",
                     "N_DISTANT", "N_POINT", "HAS_SPECULAR", "SPECULAR_POWER", "SPECULAR_CUTOFF", "TWO_SIDED", "AOV_NORMAL",
                     "AOV_UV"),
     "sample": ("LEAF_SAMPLES", "ZBUF_ATOMIC64", "TARGET_CLWB"),
@@ -151,6 +152,8 @@ def context_for(dev):
 
 
 def _format(value):
+    if isinstance(value, tuple):      # a vector literal's components
+        return ",".join(_format(v) for v in value)
     if isinstance(value, bool):
         return str(int(value))
     if isinstance(value, float):
@@ -301,6 +304,12 @@ def kernel_defines(scene, options, atomic64, cpu=False, relaxed=False, clwb=Fals
         "LEAF_SAMPLES": leaf_samples(options.leaf_size),
         "REFINE": bool(options.refine),
         "REFINE_TOL": REFINE_TOL,
+        "REFINE_ITERATIONS": REFINE_ITERATIONS,
+        "EDGE_TOL": EDGE_TOL,
+        "FOLD_FLAT": FOLD_FLAT,
+        "PINCH": PINCH,
+        "FOLD_STARTS_S": FOLD_STARTS[0],
+        "FOLD_STARTS_T": FOLD_STARTS[1],
         "SUBDIVISION": SUBDIVISION_FORMS.index(options.subdivision),
         "OWNED_TILES": owned,
         "SORT_TILE": SORT_TILE,

@@ -10,7 +10,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from .camera import make_view
-from .bezier import REFINE_TOL, STALL_LEVEL, bernstein, bernstein2, bernstein_d
+from .bezier import (EDGE_TOL, FOLD_FLAT, FOLD_STARTS, PINCH, REFINE_ITERATIONS, REFINE_TOL, STALL_LEVEL,
+                     bernstein, bernstein2, bernstein_d)
 from .patches import clip_xyw, front_bound, make_pieces
 from .records import STAT_NAMES, item_hash, root_items, root_level
 
@@ -111,15 +112,10 @@ def net_pinched(x, y, size):
     return (extent <= PINCH * size[:, None]).any(1)
 
 
-PINCH = 1.0 / 64  # bound_split.cl: a boundary curve this short against the bound is pinched
-FOLD_FLAT = 1e-5  # bound_split.cl: a net triangle flat to rounding has no side
-EDGE_TOL = 1e-5  # bound_split.cl: a root this far (of the leaf) outside its rectangle is still its own
 REFINE_STOP = REFINE_TOL / 64  # bound_split.cl: a residual this small (samples) needs no more steps
-# bound_split.cl: write_leaf's 8 starts for a sample of a folding leaf (the first is linear_start's)
-FOLD_STARTS = np.array([[0.0, 0.5, 0.1, 0.9, 0.1, 0.9, 0.5, 0.5], [0.0, 0.5, 0.1, 0.1, 0.9, 0.9, 0.1, 0.9]])
 
 
-def refine_samples(X, Y, W, sx, sy, near, folds=None, iterations=12):
+def refine_samples(X, Y, W, sx, sy, near, folds=None, iterations=REFINE_ITERATIONS):
     """Newton on the leaf nets (X, Y, W: (N, 16)) for the (s, t) projecting onto samples (sx, sy)
     (bound_split.cl: linear_start, refine8): from the net linearised at the centre, stopping on a
     residual below REFINE_STOP, after a step below 1e-4, or from the fourth point on outside the
@@ -136,9 +132,10 @@ def refine_samples(X, Y, W, sx, sy, near, folds=None, iterations=12):
         b0 = np.where(ok, np.clip(0.5 - (g * fs - f * gs) / det, -1.0, 2.0), 0.5)
     folds = np.zeros(len(X), dtype=bool) if folds is None else folds
     best = None
-    for start in range(FOLD_STARTS.shape[1] if folds.any() else 1):
-        a = a0 if start == 0 else np.where(folds, FOLD_STARTS[0, start], a0)
-        b = b0 if start == 0 else np.where(folds, FOLD_STARTS[1, start], b0)
+    starts = np.asarray(FOLD_STARTS)
+    for start in range(starts.shape[1] if folds.any() else 1):
+        a = a0 if start == 0 else np.where(folds, starts[0, start], a0)
+        b = b0 if start == 0 else np.where(folds, starts[1, start], b0)
         live, last = np.ones(len(X), dtype=bool), np.zeros(len(X), dtype=bool)
         for n in range(iterations + 1):
             f, fs, ft = _bicubic(F, a, b)

@@ -22,6 +22,10 @@
                            its exact depth and (u, v), and is written only where the surface
                            reaches it; 0: every sample in the bound gets the leaf's centre
      REFINE_TOL      float REFINE: a Newton residual at most this many samples is a hit
+     REFINE_ITERATIONS, EDGE_TOL, FOLD_FLAT, PINCH, FOLD_STARTS_S, FOLD_STARTS_T
+                           Newton's most steps, how far outside its leaf a root still counts, the
+                           fold and pinch tests' thresholds and a folding leaf's 8 starts
+                           (host/bezier.py, shared with host/reference.py)
      SUBDIVISION     0|1|2 how a subpatch's control points are derived from its patch's:
                            0 restriction matrices (blossoms), O(1) per subpatch (the default);
                            1 de Casteljau halvings along the rectangle's integer path, O(level);
@@ -177,7 +181,8 @@ inline float net_scale(const float X[16], const float Y[16], const float W[16])
    W > 0, on the net scaled by k2 (net_scale). A subpatch with a silhouette (a fold of its image)
    always does; where none does the image is one sheet, so Newton finds the only surface point
    behind each sample. */
-#define FOLD_FLAT 1e-5f  /* |det| below this fraction of the product of the edge lengths: flat */
+/* FOLD_FLAT (a define, host/bezier.py): |det| below this fraction of the product of the edge
+   lengths is flat. */
 
 inline int net_folds(const float X[16], const float Y[16], const float W[16], float k2)
 {
@@ -213,7 +218,6 @@ inline int net_folds(const float X[16], const float Y[16], const float W[16], fl
    lid and bottom) is the limit; near it the map from (s, t) to the screen is singular, so Newton
    from the centre's linearisation can miss samples the leaf does hold. Such a leaf is treated as a
    folding one: split to one sample, where 8 starts are tried. */
-#define PINCH (1.0f / 64.0f)
 
 inline int net_pinched(const float x[16], const float y[16], float size)
 {
@@ -316,12 +320,11 @@ inline int classify(__global const clip_patch* patch, work_item it, uint ws, uin
     return CLS_SPLIT;
 }
 
-#define REFINE_ITERATIONS 12
 #define REFINE_STOP (REFINE_TOL / 64.0f)  /* a residual this small (samples) needs no more steps */
 #define HULL_MARGIN 0.01f  /* samples: beyond REFINE_TOL and the EDGE_TOL overhang (3e-5 of a leaf) */
-#define EDGE_TOL 1e-5f  /* a root this far (of the leaf) outside the leaf's rectangle is still its own,
-                           clamped onto it; one farther out belongs to the neighbouring leaf (or
-                           patch), whose bound holds the sample too and finds it there */
+/* EDGE_TOL (a define): a root this far (of the leaf) outside the leaf's rectangle is still its own,
+   clamped onto it; one farther out belongs to the neighbouring leaf (or patch), whose bound holds
+   the sample too and finds it there. */
 
 /* A cubic's Bernstein coefficients b0..b3 as power-basis ones: sum_k c_k t^k. */
 inline void power4(float b0, float b1, float b2, float b3, float* c0, float* c1, float* c2, float* c3)
@@ -696,8 +699,8 @@ inline void write_leaf(__global const clip_patch* patch, sample_box box, work_it
         linear_start(Xc, Yc, Wc, sx, sy, &a, &b);
         if (box.folds) {  /* lane 0 keeps the linear start, the others spread over the leaf */
             lane_mask first = (lane_mask)(-1, 0, 0, 0, 0, 0, 0, 0);
-            a = select((lanes)(0.0f, 0.5f, 0.1f, 0.9f, 0.1f, 0.9f, 0.5f, 0.5f), a, first);
-            b = select((lanes)(0.0f, 0.5f, 0.1f, 0.1f, 0.9f, 0.9f, 0.1f, 0.9f), b, first);
+            a = select((lanes)(FOLD_STARTS_S), a, first);
+            b = select((lanes)(FOLD_STARTS_T), b, first);
         }
         lane_mask hit = refine8(Xp, Yp, Wp, a, b, sx, sy, k2 * near, &s, &t, &depth, &err);
         depth /= k2;

@@ -112,7 +112,7 @@ def test_explain_prints_defines_and_follows_the_scene(tmp_path, capsys):
     shiny = json.loads(_explain(tmp_path, capsys, 0.5, "--json"))
     assert plain["defines"]["HAS_SPECULAR"] == 0 and shiny["defines"]["HAS_SPECULAR"] == 1
     assert "-DHAS_SPECULAR=0" in plain["programs"]["shade"]["build_options"]
-    assert plain["defines"] == {k: int(v) if isinstance(v, bool) else v for k, v in
+    assert plain["defines"] == {k: int(v) if isinstance(v, bool) else list(v) if isinstance(v, tuple) else v for k, v in
                                 patchcl.device.kernel_defines(patchcl.scene_from_dict(json.loads(
                                     (tmp_path / "ks0.json").read_text())), patchcl.RenderOptions(), True, cpu=True,
                                     relaxed=patchcl.device.has_relaxed_loads(patchcl.device.select_device(None)),
