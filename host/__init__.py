@@ -8,8 +8,9 @@ __version__ = "0.1.0"
 
 from .options import RenderOptions
 from .scene import Scene, SceneError, SceneWarning, load_scene, scene_from_dict
-from .render import RenderError, RenderResult, RenderStats, RenderWarning, render
+from .render import RenderError, Renderer, RenderResult, RenderStats, RenderWarning, release_buffers, render
 from .output import write_image
 
 __all__ = ["RenderOptions", "Scene", "SceneError", "SceneWarning", "load_scene", "scene_from_dict",
-           "RenderError", "RenderResult", "RenderStats", "RenderWarning", "render", "write_image"]
+           "RenderError", "Renderer", "RenderResult", "RenderStats", "RenderWarning", "release_buffers", "render",
+           "write_image"]

@@ -9,7 +9,6 @@ processes the driver keeps built binaries: PoCL in its kernel cache ($POCL_CACHE
 import functools
 import importlib.resources
 import os
-import threading
 from pathlib import Path
 
 import numpy as np
@@ -143,12 +142,13 @@ def adds_clwb(dev):
 
 
 @functools.lru_cache(maxsize=None)
-def context_for(dev):
-    """(context, profiling queue) for a device, made once per process."""
+def shared_context(dev):
+    """The context of a device, made once per process and shared by every Renderer on it (contexts
+    and built programs may be used from any thread; queues, kernels and buffers are a Renderer's
+    own), its record layouts checked."""
     ctx = cl.Context([dev])
-    queue = cl.CommandQueue(ctx, properties=cl.command_queue_properties.PROFILING_ENABLE)
-    check_layout(ctx, queue)
-    return ctx, queue
+    check_layout(ctx, cl.CommandQueue(ctx))
+    return ctx
 
 
 def _format(value):
@@ -185,9 +185,8 @@ def program_source(name):
 
 
 class Kernels:
-    """The kernels of one built program, each retrieved once per thread (a retrieval costs a new
-    cl.Kernel; the host sets a kernel's arguments once per frame, so threads rendering at the same
-    time must not share one)."""
+    """The kernels of one built program for one Renderer: each a cl.Kernel made at first use. The
+    host sets a kernel's arguments every frame, so two Renderers (two threads) never share one."""
 
     def __init__(self, program):
         self.program = program
@@ -196,30 +195,28 @@ class Kernels:
     def __getattr__(self, name):
         if name.startswith("_"):
             raise AttributeError(name)
-        key = (name, threading.get_ident())
-        k = self._kernels.get(key)
+        k = self._kernels.get(name)
         if k is None:
-            k = self._kernels[key] = cl.Kernel(self.program, name)
+            k = self._kernels[name] = cl.Kernel(self.program, name)
         return k
 
 
-_built = {}
+_built = {}   # (context, program name, build options) -> cl.Program: a build costs seconds
 
 
-def get_kernels(ctx, name, defines):
-    """The kernels of kernels/<name>.cl built for these defines, built once per context and
-    defines: `get_kernels(ctx, "shade", defines).shade(queue, ...)`."""
+def build_program(ctx, name, defines):
+    """kernels/<name>.cl built for these defines, once per context and defines."""
     options = build_options(name, defines)
     key = (ctx.int_ptr, name, tuple(options))
-    kernels = _built.get(key)
-    if kernels is None:
+    prog = _built.get(key)
+    if prog is None:
         try:
             prog = cl.Program(ctx, program_source(name)).build(options=options)
         except cl.Error as e:
             raise DeviceError(f"kernels/{name}.cl failed to build on {describe(ctx.devices[0])} "
                               f"with options {' '.join(options)}:\n{e}") from None
-        kernels = _built[key] = Kernels(prog)
-    return kernels
+        _built[key] = prog
+    return prog
 
 
 def launch(queue, kernel, global_size, local_size, *args):
@@ -246,36 +243,11 @@ def set_args(kernel, *args):
     kernel.set_args(*args)
 
 
-KEEP_BUFFER_BYTES = 2**30  # render() frees the kept buffers when they exceed this in all
-_scratch = {}
-
-
-def scratch_buffer(ctx, role, nbytes):
-    """A read-write device buffer of at least nbytes for one role in a render (the z-buffer, the
-    worklist pool, an output plane), kept for the next render on the same context and thread: a
-    batch of frames allocates its buffers, and the OS clears their pages, once rather than per
-    frame (at 1024x1024 that was about 10% of the frame on PoCL). release_buffers() frees them;
-    render() does so after a frame whose buffers exceed KEEP_BUFFER_BYTES (4096x4096 and up)."""
-    key = (ctx.int_ptr, threading.get_ident(), role)
-    buf = _scratch.get(key)
-    if buf is None or buf.size < nbytes:
-        _scratch.pop(key, None)  # the old one is freed before the larger one is made
-        buf = _scratch[key] = cl.Buffer(ctx, cl.mem_flags.READ_WRITE, max(1, int(nbytes)))
-    return buf
-
-
-def release_buffers(keep_bytes=0):
-    """Free the device buffers kept between renders (scratch_buffer), unless they take at most
-    keep_bytes in all."""
-    if sum(buf.size for buf in _scratch.values()) > keep_bytes:
-        _scratch.clear()
-
-
 def check_layout(ctx, queue):
     """Refuse to run if the compiled structs of records.h differ from host/records.py."""
     want = expected_layout()
     out = cl.Buffer(ctx, cl.mem_flags.WRITE_ONLY, 4 * len(want))
-    get_kernels(ctx, "layout", {}).layout_check(queue, (1,), None, out)
+    build_program(ctx, "layout", {}).layout_check(queue, (1,), None, out)
     got = np.empty(len(want), dtype=np.uint32)
     cl.enqueue_copy(queue, got, out)
     if got.tolist() != want:

@@ -135,8 +135,8 @@ def caches(dev, build_opts):
     from . import device as devmod
     out = {"in_process": {
         "where": "patchcl.device._built: a dict keyed by (context, program name, build options); "
-                 "one context per device (patchcl.device.context_for), so each program is built once per "
-                 "process and defines",
+                 "one context per device (patchcl.device.shared_context), shared by every Renderer, so "
+                 "each program is built once per process and defines",
         "entries_now": len(devmod._built)}}
     try:
         import platformdirs

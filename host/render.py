@@ -9,6 +9,7 @@ The stages, each owned by a host module mirroring a kernel file:
 from dataclasses import dataclass, field
 import math
 import sys
+import threading
 import time
 import warnings
 
@@ -181,136 +182,209 @@ def check_frame(scene, options, dev, extra_bytes=0, output=None):
     memory.check(needed + extra_bytes, f"{size_key}: a {width}x{height} render" + (f" to {output}" if output else ""))
 
 
+KEEP_BUFFER_BYTES = 2**30  # a Renderer frees its kept buffers after a frame whose buffers exceed this
+
+
+class Renderer:
+    """Renders frames on one OpenCL device: owns its command queue, its kernels and its buffers,
+    made once and kept for the next frame (a batch of frames allocates them once). The device's
+    context and built programs are shared by every Renderer in the process (a build costs seconds;
+    both may be used from any thread). One Renderer serves one thread at a time; two threads render
+    at once with a Renderer each.
+
+        renderer = Renderer(options=RenderOptions(width=256, height=256))
+        for scene in scenes:
+            result = renderer.render(scene)
+
+    device: as RenderOptions.device (default: options.device, then PYOPENCL_CTX, then PoCL);
+    options: the default RenderOptions of render() (its device field is not used after this)."""
+
+    def __init__(self, device=None, options=None):
+        self.options = (options or RenderOptions()).validated()
+        self.device = devmod.select_device(device if device is not None else self.options.device)
+        self.context = devmod.shared_context(self.device)
+        self.queue = cl.CommandQueue(self.context, properties=cl.command_queue_properties.PROFILING_ENABLE)
+        self._kernels = {}   # (program, build options) -> device.Kernels, this Renderer's own
+        self._buffers = {}   # role -> cl.Buffer, kept between frames
+
+    def kernels(self, name, defines):
+        """The kernels of kernels/<name>.cl built for these defines: kernels(...).shade."""
+        key = (name, tuple(devmod.build_options(name, defines)))
+        k = self._kernels.get(key)
+        if k is None:
+            k = self._kernels[key] = devmod.Kernels(devmod.build_program(self.context, name, defines))
+        return k
+
+    def buffer(self, role, nbytes):
+        """A read-write device buffer of at least nbytes for one role in a frame (the z-buffer, the
+        worklist pool, an output plane), kept for the next frame: the OS clears a new buffer's
+        pages, so a batch allocates each once rather than per frame."""
+        buf = self._buffers.get(role)
+        if buf is None or buf.size < nbytes:
+            self._buffers.pop(role, None)   # the old one is freed before the larger one is made
+            buf = self._buffers[role] = cl.Buffer(self.context, cl.mem_flags.READ_WRITE, max(1, int(nbytes)))
+        return buf
+
+    def release(self, keep_bytes=0):
+        """Free the kept buffers, unless they take at most keep_bytes in all."""
+        if sum(buf.size for buf in self._buffers.values()) > keep_bytes:
+            self._buffers.clear()
+
+    def render(self, scene, options=None):
+        """Render a scene.Scene with RenderOptions (default: the Renderer's); returns a RenderResult."""
+        options = (options or self.options).validated()
+        width = options.width or scene.width
+        height = options.height or scene.height
+        if not abs(scene.camera.near) < FLOAT32_MAX:
+            raise RenderError(f"{_at(scene, 'camera.near')}: {scene.camera.near:g} is beyond float32 range")
+        dev = self.device
+        cpu = bool(dev.type & cl.device_type.CPU)
+        check_frame(scene, options, dev)
+        atomic64 = _zbuffer_mode(dev, options)
+        t0 = time.perf_counter()
+        view = make_view(scene.camera, width, height)
+        fov_key = _at(scene, "camera.fov_y")
+        if not view.focal_px < float(np.finfo(np.float32).max) / max(width, height):
+            raise RenderError(f"{fov_key}: {scene.camera.fov_y:g} degrees: the focal length, {view.focal_px:g} "
+                              f"pixels, is beyond float32 range")
+        pieces = make_pieces(scene.patches, view)
+        if pieces.unresolved:
+            raise RenderError(f"{fov_key}: {scene.camera.fov_y:g} degrees magnifies the surface beyond what float64 "
+                              f"control points resolve: {pieces.unresolved} pieces, split on the host as far as "
+                              f"float64 allows, still reach {pieces.worst_ratio:.3g} samples from the view axis per "
+                              f"unit of depth, where float32 holds {PIECE_RATIO:g}; use a fov_y of at least about "
+                              f"{scene.camera.fov_y * pieces.worst_ratio / PIECE_RATIO:.2g}")
+        host_ms = 1e3 * (time.perf_counter() - t0)
+        t_build = time.perf_counter()
+        ctx, queue = self.context, self.queue
+        defines = devmod.kernel_defines(scene, options, atomic64, cpu=cpu,
+                                        relaxed=devmod.has_relaxed_loads(dev), clwb=devmod.adds_clwb(dev))
+        programs = {name: self.kernels(name, defines) for name in ("bound_split", "sample", "shade")}
+        programs["atomic64"] = atomic64
+        programs["owned_tiles"] = defines["OWNED_TILES"]
+        programs["sort_tile"] = defines["SORT_TILE"]
+        limit = devmod.kernel_work_group_limit(programs["bound_split"].bound_split, dev)
+        if options.work_group_size > limit:
+            raise RenderError(f"work_group_size {options.work_group_size}: the subdivision kernel allows at most "
+                              f"{limit} on {devmod.describe(dev)}")
+        build_ms = 1e3 * (time.perf_counter() - t_build)
+
+        t0 = time.perf_counter()
+        # The queue is held until the first launch is enqueued (subdivide calls start): on 2 cores this
+        # thread gets no core while PoCL's two threads run a kernel, so the clear, enqueued early, had
+        # kept it from enqueueing the rest until the clear was done.
+        gate = cl.UserEvent(ctx)
+
+        def start():
+            if gate.command_execution_status != cl.command_execution_status.COMPLETE:
+                gate.set_status(cl.command_execution_status.COMPLETE)
+
+        try:
+            clip_np = to_clip(pieces.ctrl, view, xyw=pieces.xyw)
+        except RangeError as e:
+            patch = int(pieces.patch[e.index])
+            k = next((i for i, o in enumerate(scene.objects) if o.first_patch <= patch < o.first_patch + o.count), None)
+            where = _at(scene, f"objects[{k}]" if k is not None else "patches")
+            raise ValueError(f"{where}: patch {patch} lies beyond float32 range from the eye (camera.eye "
+                             f"{[float(c) for c in view.eye]}) once projected; {e.count} pieces do") from None
+        try:
+            cl.enqueue_barrier(queue, wait_for=[gate])
+            world_np = to_world(pieces.ctrl, view)
+            mf = cl.mem_flags
+            events = []
+            clip_g = cl.Buffer(ctx, mf.READ_ONLY, max(1, clip_np.nbytes))
+            if len(clip_np):
+                events.append(("upload", cl.enqueue_copy(queue, clip_g, clip_np, is_blocking=False)))
+            tiled = memory.tiled_samples(width, height, defines["SORT_TILE"])
+            owned = defines["OWNED_TILES"]
+            zbuf_g = self.buffer("zbuf", memory.zbuffer_bytes(width, height, defines["SORT_TILE"], owned))
+            images, outputs_g = output_planes(self, defines, width, height)
+            zrec_g = None if owned else self.buffer("zrec", HIT_RECORD.itemsize * tiled)
+            if owned:   # enqueued by subdivide, behind the first launch
+                clear = lambda: clear_frame(queue, programs["shade"], zbuf_g, scene, width, height, outputs_g)
+            else:
+                clear = lambda: cl.enqueue_fill_buffer(queue, zbuf_g, np.uint8(0xFF), 0, 8 * tiled)
+            world_g = cl.Buffer(ctx, mf.READ_ONLY, max(1, world_np.nbytes))
+            if len(world_np):
+                events.append(("upload", cl.enqueue_copy(queue, world_g, world_np, is_blocking=False)))
+            shading = shading_args(ctx, scene, pieces, view)
+            sub = subdivide(self, programs, clip_g, world_g, len(clip_np), width, height, view.near,
+                            zbuf_g, zrec_g, shading + tuple(outputs_g.values()), options, clear, start)
+        except BaseException:
+            start()
+            queue.finish()   # the clear writes into the result arrays (zero-copy): not freed under it
+            raise
+        if not owned:
+            events.append(("shade", shade(queue, programs["shade"], zbuf_g, zrec_g, world_g, scene, width, height,
+                                          shading, outputs_g)))
+        images, read_events = read_outputs(queue, images, outputs_g)
+        collect_counts(sub)
+        total_ms = host_ms + 1e3 * (time.perf_counter() - t0)
+        self.release(KEEP_BUFFER_BYTES)
+
+        stage_ms, launches = {}, {}
+        for stage, ev in events + sub.events + read_events:
+            # get_profiling_info, not ev.profile.*: a tenth of the host time for the frame's 20-odd events
+            stage_ms[stage] = stage_ms.get(stage, 0.0) + 1e-6 * (ev.get_profiling_info(PROFILE_END)
+                                                                  - ev.get_profiling_info(PROFILE_START))
+            launches[stage] = launches.get(stage, 0) + 1
+        stats = RenderStats(
+            device=devmod.describe(dev), width=width, height=height, patches=len(scene.patches),
+            pieces=len(clip_np), pieces_culled=pieces.culled,
+            zbuffer="atomic64" if atomic64 else "two-pass", defines=defines, stage_ms=stage_ms,
+            launches=launches, build_ms=build_ms, total_ms=total_ms, items_per_level=sub.items_per_level,
+            counts=sub.counts, root_level=sub.root_level, chunks=sub.chunks, peak_worklist_bytes=sub.peak_bytes,
+            budget_bytes=sub.bytes_budget, covered_pixels=sub.covered,
+            samples_written=sub.samples_written, samples_rejected=sub.samples_rejected,
+            samples_occluded=sub.samples_occluded, leaf_sorts=sub.leaf_sorts,
+            error_bound_px=devmod.error_bound(options), max_error_px=sub.max_error_samples)
+        c = sub.counts
+        if c["depth_limit"] + c["precision_limit"] + c["eye_discards"]:
+            warnings.warn(f"subpatches whose bounds still held several samples were discarded, so the image "
+                          f"may have holes there: {c['depth_limit']} at the depth limit (max_level "
+                          f"{options.max_level}), {c['precision_limit']} at the limit of float32 precision, "
+                          f"{c['eye_discards']} straddling the near plane (max_eye_splits "
+                          f"{options.max_eye_splits})", RenderWarning)
+        if _radiance_bound(scene) > FLOAT32_MAX / 8 and not np.isfinite(images["color"]).all():
+            raise RenderError(f"{_at(scene, 'lights, materials')}: the shaded colour overflows float32 at "
+                              f"{int((~np.isfinite(images['color'])).any(-1).sum())} pixels: lower the lights' "
+                              f"intensities or the materials' coefficients")
+        patch = uv = None
+        if "patch_uv" in images:
+            # (piece, u, v on the piece) -> (patch, u, v on the patch), in float64.
+            puv = images["patch_uv"]
+            piece = puv[..., 0].astype(np.int64)
+            hit = piece >= 0
+            patch = np.where(hit, pieces.patch[np.maximum(piece, 0)] if len(pieces.patch) else -1, -1).astype(np.int32)
+            uv = np.zeros(puv.shape[:2] + (2,))
+            if hit.any():
+                rect = pieces.rect[piece[hit]]
+                uv[hit] = rect[:, :2] + rect[:, 2:] * puv[hit][:, 1:].astype(np.float64)
+        return RenderResult(color=images["color"], alpha=images["alpha"],
+                            z=images["depth"], normal=images.get("normal"), patch=patch, uv=uv, stats=stats,
+                            view=view, aovs=options.aovs, scene_path=scene.path)
+
+
+_renderers = {}   # (thread, device spec) -> the Renderer render() uses there
+_renderers_lock = threading.Lock()
+
+
 def render(scene, options=None):
-    """Render a scene.Scene with RenderOptions; returns a RenderResult."""
+    """Render a scene.Scene with RenderOptions; returns a RenderResult. The one-call form: a
+    Renderer per thread and device, kept for the next call (release_buffers() frees its buffers)."""
     options = (options or RenderOptions()).validated()
-    width = options.width or scene.width
-    height = options.height or scene.height
-    if not abs(scene.camera.near) < FLOAT32_MAX:
-        raise RenderError(f"{_at(scene, 'camera.near')}: {scene.camera.near:g} is beyond float32 range")
-    dev = devmod.select_device(options.device)
-    cpu = bool(dev.type & cl.device_type.CPU)
-    check_frame(scene, options, dev)
-    atomic64 = _zbuffer_mode(dev, options)
-    t0 = time.perf_counter()
-    view = make_view(scene.camera, width, height)
-    fov_key = _at(scene, "camera.fov_y")
-    if not view.focal_px < float(np.finfo(np.float32).max) / max(width, height):
-        raise RenderError(f"{fov_key}: {scene.camera.fov_y:g} degrees: the focal length, {view.focal_px:g} "
-                          f"pixels, is beyond float32 range")
-    pieces = make_pieces(scene.patches, view)
-    if pieces.unresolved:
-        raise RenderError(f"{fov_key}: {scene.camera.fov_y:g} degrees magnifies the surface beyond what float64 "
-                          f"control points resolve: {pieces.unresolved} pieces, split on the host as far as "
-                          f"float64 allows, still reach {pieces.worst_ratio:.3g} samples from the view axis per "
-                          f"unit of depth, where float32 holds {PIECE_RATIO:g}; use a fov_y of at least about "
-                          f"{scene.camera.fov_y * pieces.worst_ratio / PIECE_RATIO:.2g}")
-    host_ms = 1e3 * (time.perf_counter() - t0)
-    t_build = time.perf_counter()
-    ctx, queue = devmod.context_for(dev)
-    defines = devmod.kernel_defines(scene, options, atomic64, cpu=cpu,
-                                    relaxed=devmod.has_relaxed_loads(dev), clwb=devmod.adds_clwb(dev))
-    programs = {name: devmod.get_kernels(ctx, name, defines) for name in ("bound_split", "sample", "shade")}
-    programs["atomic64"] = atomic64
-    programs["owned_tiles"] = defines["OWNED_TILES"]
-    programs["sort_tile"] = defines["SORT_TILE"]
-    limit = devmod.kernel_work_group_limit(programs["bound_split"].bound_split, dev)
-    if options.work_group_size > limit:
-        raise RenderError(f"work_group_size {options.work_group_size}: the subdivision kernel allows at most "
-                          f"{limit} on {devmod.describe(dev)}")
-    build_ms = 1e3 * (time.perf_counter() - t_build)
+    key = (threading.get_ident(), options.device)
+    renderer = _renderers.get(key)
+    if renderer is None:
+        renderer = Renderer(options=options)
+        with _renderers_lock:
+            _renderers[key] = renderer
+    return renderer.render(scene, options)
 
-    t0 = time.perf_counter()
-    # The queue is held until the first launch is enqueued (subdivide calls start): on 2 cores this
-    # thread gets no core while PoCL's two threads run a kernel, so the clear, enqueued early, had
-    # kept it from enqueueing the rest until the clear was done.
-    gate = cl.UserEvent(ctx)
 
-    def start():
-        if gate.command_execution_status != cl.command_execution_status.COMPLETE:
-            gate.set_status(cl.command_execution_status.COMPLETE)
+def release_buffers():
+    """Free the device buffers that render()'s Renderers keep between frames."""
+    with _renderers_lock:
+        for renderer in _renderers.values():
+            renderer.release()
 
-    try:
-        clip_np = to_clip(pieces.ctrl, view, xyw=pieces.xyw)
-    except RangeError as e:
-        patch = int(pieces.patch[e.index])
-        k = next((i for i, o in enumerate(scene.objects) if o.first_patch <= patch < o.first_patch + o.count), None)
-        where = _at(scene, f"objects[{k}]" if k is not None else "patches")
-        raise ValueError(f"{where}: patch {patch} lies beyond float32 range from the eye (camera.eye "
-                         f"{[float(c) for c in view.eye]}) once projected; {e.count} pieces do") from None
-    try:
-        cl.enqueue_barrier(queue, wait_for=[gate])
-        world_np = to_world(pieces.ctrl, view)
-        mf = cl.mem_flags
-        events = []
-        clip_g = cl.Buffer(ctx, mf.READ_ONLY, max(1, clip_np.nbytes))
-        if len(clip_np):
-            events.append(("upload", cl.enqueue_copy(queue, clip_g, clip_np, is_blocking=False)))
-        tiled = memory.tiled_samples(width, height, defines["SORT_TILE"])
-        owned = defines["OWNED_TILES"]
-        zbuf_g = devmod.scratch_buffer(ctx, "zbuf", memory.zbuffer_bytes(width, height, defines["SORT_TILE"], owned))
-        images, outputs_g = output_planes(queue, defines, width, height)
-        zrec_g = None if owned else devmod.scratch_buffer(ctx, "zrec", HIT_RECORD.itemsize * tiled)
-        if owned:   # enqueued by subdivide, behind the first launch
-            clear = lambda: clear_frame(queue, programs["shade"], zbuf_g, scene, width, height, outputs_g)
-        else:
-            clear = lambda: cl.enqueue_fill_buffer(queue, zbuf_g, np.uint8(0xFF), 0, 8 * tiled)
-        world_g = cl.Buffer(ctx, mf.READ_ONLY, max(1, world_np.nbytes))
-        if len(world_np):
-            events.append(("upload", cl.enqueue_copy(queue, world_g, world_np, is_blocking=False)))
-        shading = shading_args(ctx, scene, pieces, view)
-        sub = subdivide(queue, programs, clip_g, world_g, len(clip_np), width, height, view.near,
-                        zbuf_g, zrec_g, shading + tuple(outputs_g.values()), options, clear, start)
-    except BaseException:
-        start()
-        queue.finish()   # the clear writes into the result arrays (zero-copy): not freed under it
-        raise
-    if not owned:
-        events.append(("shade", shade(queue, programs["shade"], zbuf_g, zrec_g, world_g, scene, width, height,
-                                      shading, outputs_g)))
-    images, read_events = read_outputs(queue, images, outputs_g)
-    collect_counts(sub)
-    total_ms = host_ms + 1e3 * (time.perf_counter() - t0)
-    devmod.release_buffers(devmod.KEEP_BUFFER_BYTES)
-
-    stage_ms, launches = {}, {}
-    for stage, ev in events + sub.events + read_events:
-        # get_profiling_info, not ev.profile.*: a tenth of the host time for the frame's 20-odd events
-        stage_ms[stage] = stage_ms.get(stage, 0.0) + 1e-6 * (ev.get_profiling_info(PROFILE_END)
-                                                              - ev.get_profiling_info(PROFILE_START))
-        launches[stage] = launches.get(stage, 0) + 1
-    stats = RenderStats(
-        device=devmod.describe(dev), width=width, height=height, patches=len(scene.patches),
-        pieces=len(clip_np), pieces_culled=pieces.culled,
-        zbuffer="atomic64" if atomic64 else "two-pass", defines=defines, stage_ms=stage_ms,
-        launches=launches, build_ms=build_ms, total_ms=total_ms, items_per_level=sub.items_per_level,
-        counts=sub.counts, root_level=sub.root_level, chunks=sub.chunks, peak_worklist_bytes=sub.peak_bytes,
-        budget_bytes=sub.bytes_budget, covered_pixels=sub.covered,
-        samples_written=sub.samples_written, samples_rejected=sub.samples_rejected,
-        samples_occluded=sub.samples_occluded, leaf_sorts=sub.leaf_sorts,
-        error_bound_px=devmod.error_bound(options), max_error_px=sub.max_error_samples)
-    c = sub.counts
-    if c["depth_limit"] + c["precision_limit"] + c["eye_discards"]:
-        warnings.warn(f"subpatches whose bounds still held several samples were discarded, so the image "
-                      f"may have holes there: {c['depth_limit']} at the depth limit (max_level "
-                      f"{options.max_level}), {c['precision_limit']} at the limit of float32 precision, "
-                      f"{c['eye_discards']} straddling the near plane (max_eye_splits "
-                      f"{options.max_eye_splits})", RenderWarning)
-    if _radiance_bound(scene) > FLOAT32_MAX / 8 and not np.isfinite(images["color"]).all():
-        raise RenderError(f"{_at(scene, 'lights, materials')}: the shaded colour overflows float32 at "
-                          f"{int((~np.isfinite(images['color'])).any(-1).sum())} pixels: lower the lights' "
-                          f"intensities or the materials' coefficients")
-    patch = uv = None
-    if "patch_uv" in images:
-        # (piece, u, v on the piece) -> (patch, u, v on the patch), in float64.
-        puv = images["patch_uv"]
-        piece = puv[..., 0].astype(np.int64)
-        hit = piece >= 0
-        patch = np.where(hit, pieces.patch[np.maximum(piece, 0)] if len(pieces.patch) else -1, -1).astype(np.int32)
-        uv = np.zeros(puv.shape[:2] + (2,))
-        if hit.any():
-            rect = pieces.rect[piece[hit]]
-            uv[hit] = rect[:, :2] + rect[:, 2:] * puv[hit][:, 1:].astype(np.float64)
-    return RenderResult(color=images["color"], alpha=images["alpha"],
-                        z=images["depth"], normal=images.get("normal"), patch=patch, uv=uv, stats=stats,
-                        view=view, aovs=options.aovs, scene_path=scene.path)

@@ -4,7 +4,7 @@ or the deferred shading pass (GPUs), and the outputs read back."""
 import numpy as np
 import pyopencl as cl
 
-from .device import kernel_work_group_limit, launch, scratch_buffer
+from .device import kernel_work_group_limit, launch
 from .records import MATERIAL
 
 
@@ -33,11 +33,11 @@ def light_records(lights, eye):
     return ambient, packed
 
 
-def output_planes(queue, defines, w, h):
+def output_planes(renderer, defines, w, h):
     """The output planes a render asks for: ({name: numpy array [row][column][...] float32}, {name:
     buffer}), in the order of the kernels' OUTPUT_ARGS (kernels/shading.h): color (3), alpha, depth,
     then normal (3) and patch_uv (3: piece, u, v) where AOV_NORMAL, AOV_UV."""
-    ctx = queue.context
+    ctx = renderer.context
     outputs = {"color": (3,), "alpha": (), "depth": ()}
     if defines["AOV_NORMAL"]:
         outputs["normal"] = (3,)
@@ -46,14 +46,14 @@ def output_planes(queue, defines, w, h):
     # On a device sharing the host's memory (PoCL) the kernels write straight into the result arrays
     # (CL_MEM_USE_HOST_PTR over page-aligned arrays; mapping them for reading copies nothing):
     # 20 MB of copying at 1024x1024 saved. Elsewhere the planes are device buffers read back.
-    zero_copy = host_unified(queue.device)
+    zero_copy = host_unified(renderer.device)
     result = {name: _page_aligned((h, w) + shape) if zero_copy else np.empty((h, w) + shape, np.float32)
               for name, shape in outputs.items()}
     mf = cl.mem_flags
     if zero_copy:
         buffers = {name: cl.Buffer(ctx, mf.WRITE_ONLY | mf.USE_HOST_PTR, hostbuf=a) for name, a in result.items()}
     else:
-        buffers = {name: scratch_buffer(ctx, name, a.nbytes) for name, a in result.items()}
+        buffers = {name: renderer.buffer(name, a.nbytes) for name, a in result.items()}
     return result, buffers
 
 

@@ -30,7 +30,7 @@ import time
 import numpy as np
 import pyopencl as cl
 
-from .device import leaf_samples, scratch_buffer, set_args
+from .device import leaf_samples, set_args
 from .records import EXTRA_STATS, LEAF_RECORD, LEAF_SLOT, STAT_NAMES, WORK_ITEM, root_items, root_level
 
 PROGRESS_SECONDS = 0.5  # --progress prints at most this often
@@ -138,7 +138,7 @@ def compaction(segments):
     return moved, moves
 
 
-def subdivide(queue, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf_g, zrec_g, frame_args, options,
+def subdivide(renderer, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf_g, zrec_g, frame_args, options,
               clear, start):
     """Run Catmull subdivision of every patch into the z-buffer (zbuf_g: ws*hs keys, zrec_g: hit
     records for commit, None where write_tiles shades as it writes); clip_g and world_g: the patches
@@ -149,7 +149,7 @@ def subdivide(queue, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf_g,
     enqueued, so that they run back to back).
 
     Returns SubdivisionStats. Raises BudgetError if the budget holds less than the work needs."""
-    ctx = queue.context
+    ctx, queue = renderer.context, renderer.queue
     owned = programs["owned_tiles"]  # write_tiles: no slots, no commit (bound_split.cl: OWNED_TILES)
     slots_per_item = 0 if owned else leaf_samples(options.leaf_size)
     stats = SubdivisionStats(bytes_budget=worklist_bytes(options, ctx.devices[0]))
@@ -179,7 +179,7 @@ def subdivide(queue, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf_g,
         return stats
 
     mf = cl.mem_flags
-    pool_g = scratch_buffer(ctx, "pool", capacity * WORK_ITEM.itemsize)
+    pool_g = renderer.buffer("pool", capacity * WORK_ITEM.itemsize)
     slot_bytes = slots_per_item * LEAF_SLOT.itemsize
     slots_cap = 0  # grown as leaf chunks need, up to LEAF_CHUNK
     slots_g = None
@@ -188,18 +188,18 @@ def subdivide(queue, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf_g,
     tiles_y = -(-hs // tile)
     n_tiles = tiles_x * tiles_y
     band = tile_band(tiles_x, tiles_y, ctx.devices[0].max_compute_units)
-    tile_count_g = scratch_buffer(ctx, "tile_count", 4 * n_tiles)
-    tile_start_g = scratch_buffer(ctx, "tile_start", 4 * n_tiles)
-    tile_end_g = scratch_buffer(ctx, "tile_end", 4 * n_tiles)
+    tile_count_g = renderer.buffer("tile_count", 4 * n_tiles)
+    tile_start_g = renderer.buffer("tile_start", 4 * n_tiles)
+    tile_end_g = renderer.buffer("tile_end", 4 * n_tiles)
     cl.enqueue_fill_buffer(queue, tile_count_g, np.uint32(0), 0, 4 * n_tiles)
     # children appended so far, leaves listed, halves and quarters classified (bound_split.cl)
     appended_g = cl.Buffer(ctx, mf.READ_WRITE, 16)
     cl.enqueue_fill_buffer(queue, appended_g, np.uint32(0), 0, 16)
     leaf_cap = LEAF_LIST_CHUNKS * max_chunk
-    leaves_g = scratch_buffer(ctx, "leaves", leaf_cap * LEAF_RECORD.itemsize)
-    keys_g = scratch_buffer(ctx, "leaf_keys", leaf_cap * 8)
-    rank_g = scratch_buffer(ctx, "leaf_rank", leaf_cap * 4)
-    tile_keys_g = scratch_buffer(ctx, "tile_keys", leaf_cap * 8)
+    leaves_g = renderer.buffer("leaves", leaf_cap * LEAF_RECORD.itemsize)
+    keys_g = renderer.buffer("leaf_keys", leaf_cap * 8)
+    rank_g = renderer.buffer("leaf_rank", leaf_cap * 4)
+    tile_keys_g = renderer.buffer("tile_keys", leaf_cap * 8)
     n_stats = len(STAT_NAMES) + len(EXTRA_STATS)
     stats_g = cl.Buffer(ctx, mf.READ_WRITE, 4 * n_stats)
     cl.enqueue_fill_buffer(queue, stats_g, np.uint32(0), 0, 4 * n_stats)
@@ -282,7 +282,7 @@ def subdivide(queue, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf_g,
             k = min(step, n - first)
             if k > slots_cap:
                 slots_cap = min(step, max(k, 2 * slots_cap, 1))
-                slots_g = scratch_buffer(ctx, "slots", slots_cap * slot_bytes)
+                slots_g = renderer.buffer("slots", slots_cap * slot_bytes)
                 for kernel, arg in ((write_leaves, 5), (commit, 4)) + (((payload_min, 4),) if payload_min else ()):
                     args[kernel][arg] = slots_g
             gsize = _round_up(k, wg)

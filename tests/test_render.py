@@ -294,15 +294,15 @@ def test_owned_tiles_never_read_keys_left_from_an_earlier_frame(teapot, monkeypa
         look_at=(0.2, 0.0, 1.4), up=(0.0, 0.0, 1.0), fov_y=35.0, near=1.0))
     kw = dict(aovs=("uv", "normal"))
     frames = {}
+    renderer = patchcl.Renderer()
     for owned in (False, True, True):
-        r = frames[owned] = _render(scene, leaf_writes="owned" if owned else "atomic", **kw)
+        r = frames[owned] = renderer.render(scene, patchcl.RenderOptions(leaf_writes="owned" if owned else "atomic", **kw))
         assert r.stats.defines["OWNED_TILES"] == owned
         assert r.alpha[-1].all() and r.alpha[:, -1].all()   # the last row and column are written
         for name in ("color", "z", "normal", "patch", "uv"):
             assert getattr(r, name).tobytes() == getattr(frames[False], name).tobytes(), (owned, name)
         if owned:   # poison what the next frame keeps: keys 0, every mask bit set
-            ctx, queue = patchcl.device.context_for(patchcl.device.select_device(None))
-            zbuf = patchcl.device.scratch_buffer(ctx, "zbuf", 0)
+            queue, zbuf = renderer.queue, renderer.buffer("zbuf", 0)
             tiled = importlib.import_module("patchcl.memory").tiled_samples(157, 93, r.stats.defines["SORT_TILE"])
             cl.enqueue_fill_buffer(queue, zbuf, np.uint8(0), 0, 8 * tiled)
             cl.enqueue_fill_buffer(queue, zbuf, np.uint8(0xFF), 8 * tiled, 4 * (tiled // 32)).wait()
@@ -367,9 +367,10 @@ def test_leaf_buckets_match_a_numpy_sort(teapot):
     random keys with ties, empty tiles and one tile of 5,000 leaves (Shell sort's larger gaps)."""
     import pyopencl as cl
     dev = patchcl.device.select_device(None)
-    ctx, queue = patchcl.device.context_for(dev)
+    ctx = patchcl.device.shared_context(dev)
+    queue = cl.CommandQueue(ctx)
     defines = patchcl.device.kernel_defines(teapot, patchcl.RenderOptions(), True, cpu=True)
-    prog = patchcl.device.get_kernels(ctx, "bound_split", defines)
+    prog = patchcl.device.build_program(ctx, "bound_split", defines)
     rng = np.random.default_rng(3)
     n_tiles = 700
     tile = np.concatenate([rng.integers(0, n_tiles, 20000), np.full(5000, 123)]).astype(np.uint64)
@@ -594,3 +595,33 @@ def test_folding_one_sample_leaves_take_the_nearest_sheet(teapot):
     assert both.sum() >= 0.95 * t["hit"].sum() > 0
     rel = np.abs(r.z[j, i][both] - t["z"][both]) / t["z"][both]
     assert rel.max() <= 1e-5, f"depth off by {rel.max():.2e}"
+
+
+def test_two_renderers_in_two_threads_give_the_single_thread_frames(teapot):
+    """Two Renderers, each with its own queue, kernels and buffers, rendering in two threads at once
+    (three frames each, of two sizes and both leaf-writing paths) give the frames a single thread
+    renders, bit for bit."""
+    import threading
+    jobs = [patchcl.RenderOptions(width=160, height=120, aovs=("uv", "normal")),
+            patchcl.RenderOptions(width=96, height=128, leaf_writes="atomic", aovs=("uv",))]
+    want = [_render(teapot, **{f: getattr(o, f) for f in ("width", "height", "aovs", "leaf_writes")}) for o in jobs]
+    got, errors = [[], []], []
+
+    def work(k):
+        try:
+            renderer = patchcl.Renderer(options=jobs[k])
+            for _ in range(3):
+                got[k].append(renderer.render(teapot))
+        except Exception as e:   # noqa: BLE001 - reported below
+            errors.append(e)
+
+    threads = [threading.Thread(target=work, args=(k,)) for k in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout=300)
+    assert not errors and all(len(g) == 3 for g in got), errors
+    for k in range(2):
+        for r in got[k]:
+            for name in ("color", "z", "patch", "uv"):
+                assert getattr(r, name).tobytes() == getattr(want[k], name).tobytes(), (k, name)

@@ -71,7 +71,8 @@ def _classes():
 def stage(teapot):
     """The stage kernels, built like a default render's bound_split on this device."""
     dev = devmod.select_device(None)
-    ctx, queue = devmod.context_for(dev)
+    ctx = devmod.shared_context(dev)
+    queue = cl.CommandQueue(ctx)
     defines = devmod.kernel_defines(teapot, patchcl.RenderOptions(), devmod.has_atomic64(dev),
                                     cpu=bool(dev.type & cl.device_type.CPU), clwb=devmod.adds_clwb(dev))
     prog = cl.Program(ctx, devmod.program_source("bound_split") + _HARNESS).build(

@@ -88,7 +88,8 @@ def test_restriction_matrix_is_the_kernels():
     from patchcl import device as devmod
     a = np.array([0.0, 0.25, 3 / 8, 0.5, 0.1, 0.7], dtype=np.float32)
     b = np.array([1.0, 0.5, 7 / 16, 0.5 + 2.0**-20, 0.3, 0.71], dtype=np.float32)
-    ctx, queue = devmod.context_for(devmod.select_device(None))
+    ctx = devmod.shared_context(devmod.select_device(None))
+    queue = cl.CommandQueue(ctx)
     prog = cl.Program(ctx, _ROWS_KERNEL).build(options=["-I", str(devmod.kernel_dir())])
     mf = cl.mem_flags
     a_g = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=a)

@@ -171,7 +171,8 @@ def selftest():
     see that Oclgrind reports them (so that a clean run means something)."""
     import pyopencl as cl
     from patchcl import device
-    ctx, queue = device.context_for(device.select_device())
+    ctx = device.shared_context(device.select_device())
+    queue = cl.CommandQueue(ctx)
     prg = cl.Program(ctx, SELFTEST_SRC).build()
     buf = cl.Buffer(ctx, cl.mem_flags.READ_WRITE, 16)
     cl.Kernel(prg, "oclgrind_selftest_oob")(queue, (4,), (4,), buf)
@@ -196,7 +197,7 @@ def main(names):
                 if name == "layout":
                     from patchcl import device
                     dev = device.select_device()
-                    device.context_for(dev)
+                    device.shared_context(dev)
                     info = f"layout_check passed on {device.describe(dev)}"
                 elif name == "selftest":
                     info = selftest()
