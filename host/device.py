@@ -24,10 +24,13 @@ POCL_PLATFORM = "Portable Computing Language"
 # Which defines each kernel file reads (its header comment documents them).
 PROGRAM_DEFINES = {
     "layout": (),
-    "bound_split": ("MAX_LEVEL", "MAX_EYE_SPLITS", "STALL_LEVEL", "LEAF_SIZE", "LEAF_CATMULL", "LEAF_SAMPLES", "REFINE",
-                    "REFINE_TOL", "REFINE_ITERATIONS", "EDGE_TOL", "FOLD_FLAT", "PINCH", "FOLD_STARTS_S", "FOLD_STARTS_T", "SUBDIVISION", "ZBUF_ATOMIC64", "ZBUF_RELAXED_LOAD", "TARGET_CLWB", "OWNED_TILES", "SORT_TILE",
-                    "N_DISTANT", "N_POINT", "HAS_SPECULAR", "SPECULAR_POWER", "SPECULAR_CUTOFF", "TWO_SIDED", "AOV_NORMAL",
-                    "AOV_UV"),
+    "bound_split": ("MAX_LEVEL", "MAX_EYE_SPLITS", "STALL_LEVEL", "LEAF_SIZE", "LEAF_CATMULL", "REFINE", "FOLD_FLAT",
+                    "PINCH", "SUBDIVISION", "SORT_TILE", "TARGET_CLWB"),
+    "leaf_sort": ("TARGET_CLWB",),
+    "write_leaves": ("LEAF_SAMPLES", "REFINE", "REFINE_TOL", "REFINE_ITERATIONS", "EDGE_TOL", "FOLD_STARTS_S",
+                     "FOLD_STARTS_T", "SUBDIVISION", "OWNED_TILES", "SORT_TILE", "ZBUF_ATOMIC64", "ZBUF_RELAXED_LOAD",
+                     "TARGET_CLWB", "N_DISTANT", "N_POINT", "HAS_SPECULAR", "SPECULAR_POWER", "SPECULAR_CUTOFF",
+                     "TWO_SIDED", "AOV_NORMAL", "AOV_UV"),
     "sample": ("LEAF_SAMPLES", "ZBUF_ATOMIC64", "TARGET_CLWB"),
     "shade": ("REFINE", "TARGET_CLWB", "SORT_TILE", "ZBUF_ATOMIC64", "N_DISTANT", "N_POINT", "HAS_SPECULAR", "SPECULAR_POWER", "SPECULAR_CUTOFF", "TWO_SIDED", "AOV_NORMAL", "AOV_UV"),
 }

@@ -259,7 +259,8 @@ class Renderer:
         ctx, queue = self.context, self.queue
         defines = devmod.kernel_defines(scene, options, atomic64, cpu=cpu,
                                         relaxed=devmod.has_relaxed_loads(dev), clwb=devmod.adds_clwb(dev))
-        programs = {name: self.kernels(name, defines) for name in ("bound_split", "sample", "shade")}
+        programs = {name: self.kernels(name, defines)
+                    for name in ("bound_split", "leaf_sort", "write_leaves", "sample", "shade")}
         programs["atomic64"] = atomic64
         programs["owned_tiles"] = defines["OWNED_TILES"]
         programs["sort_tile"] = defines["SORT_TILE"]

@@ -209,12 +209,12 @@ def subdivide(renderer, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf
 
     bound_split = programs["bound_split"].bound_split
     bucket_count, bucket_scan, bucket_scatter, bucket_sort = (
-        getattr(programs["bound_split"], "bucket_" + name) for name in ("count", "scan", "scatter", "sort"))
+        getattr(programs["leaf_sort"], "bucket_" + name) for name in ("count", "scan", "scatter", "sort"))
     scan_group = bucket_scan.get_work_group_info(cl.kernel_work_group_info.COMPILE_WORK_GROUP_SIZE, ctx.devices[0])[0]
     if owned:
-        write_tiles = programs["bound_split"].write_tiles
+        write_tiles = programs["write_leaves"].write_tiles
     else:
-        write_leaves = programs["bound_split"].write_leaves
+        write_leaves = programs["write_leaves"].write_leaves
         commit = programs["sample"].commit
         payload_min = None if programs["atomic64"] else programs["sample"].payload_min
     wg = options.work_group_size

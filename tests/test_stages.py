@@ -1,6 +1,6 @@
 """Kernel stages on their own against their float64 NumPy twins (host/reference.py), on small
-inputs: the functions of kernels/bound_split.cl are built with a render's own defines and called
-from a test kernel, one stage at a time.
+inputs: the functions of a kernel file (kernels/write_leaves.cl with refine.h, bound_split.cl) are
+built with a render's own defines and called from a test kernel, one stage at a time.
 
 - refine (linear_start, refine8: Newton for the (s, t) that projects onto a sample) against
   reference.refine_samples on leaf nets cut from the teapot: the same hit decisions except where
@@ -21,7 +21,7 @@ from patchcl import reference
 from patchcl.camera import make_view
 from patchcl.bezier import REFINE_TOL
 
-_HARNESS = """
+_REFINE_HARNESS = """
 __kernel void refine_stage(__global const float* nets, __global const float* samples, float near,
                            __global float* out)
 {
@@ -40,6 +40,9 @@ __kernel void refine_stage(__global const float* nets, __global const float* sam
     vstore8(depth, 5 * i + 3, out); vstore8(err, 5 * i + 4, out);
 }
 
+"""
+
+_CLASSIFY_HARNESS = """
 __kernel void classify_stage(__global const clip_patch* patches, __global const work_item* items,
                              uint ws, uint hs, float near, __global int* cls, __global float* box_out)
 {
@@ -75,9 +78,9 @@ def stage(teapot):
     queue = cl.CommandQueue(ctx)
     defines = devmod.kernel_defines(teapot, patchcl.RenderOptions(), devmod.has_atomic64(dev),
                                     cpu=bool(dev.type & cl.device_type.CPU), clwb=devmod.adds_clwb(dev))
-    prog = cl.Program(ctx, devmod.program_source("bound_split") + _HARNESS).build(
-        options=devmod.build_options("bound_split", defines))
-    return ctx, queue, prog
+    build = lambda name, harness: cl.Program(ctx, devmod.program_source(name) + harness).build(
+        options=devmod.build_options(name, defines))
+    return ctx, queue, {"refine": build("write_leaves", _REFINE_HARNESS), "classify": build("bound_split", _CLASSIFY_HARNESS)}
 
 
 def _leaf_nets(teapot, size, level, rng, count):
@@ -111,7 +114,7 @@ def test_refine_matches_the_float64_newton(teapot, stage):
     samples_g = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=samples)
     out = np.empty((n, 5, 8), np.float32)
     out_g = cl.Buffer(ctx, mf.WRITE_ONLY, out.nbytes)
-    prog.refine_stage(queue, (n,), None, nets_g, samples_g, np.float32(near), out_g)
+    prog["refine"].refine_stage(queue, (n,), None, nets_g, samples_g, np.float32(near), out_g)
     cl.enqueue_copy(queue, out, out_g)
     hit, s, t, depth, err = (out[:, k].ravel() for k in range(5))
     hit = hit > 0
@@ -159,7 +162,7 @@ def test_classify_bounds_and_classes_match_float64(teapot, stage):
     cls = np.empty((n, 2), np.int32)
     box = np.empty((n, 4), np.float32)
     cls_g, box_g = cl.Buffer(ctx, mf.WRITE_ONLY, cls.nbytes), cl.Buffer(ctx, mf.WRITE_ONLY, box.nbytes)
-    prog.classify_stage(queue, (n,), None, clip_g, items_g, np.uint32(w), np.uint32(h), np.float32(view.near),
+    prog["classify"].classify_stage(queue, (n,), None, clip_g, items_g, np.uint32(w), np.uint32(h), np.float32(view.near),
                         cls_g, box_g)
     cl.enqueue_copy(queue, cls, cls_g)
     cl.enqueue_copy(queue, box, box_g)
