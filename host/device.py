@@ -21,8 +21,18 @@ from .records import expected_layout
 
 POCL_PLATFORM = "Portable Computing Language"
 
-# Which defines each kernel file reads (its header comment documents them).
-PROGRAM_DEFINES = {
+# The programs and the kernel files each is built from: the three subdivision stages as one program
+# (one build and one cache entry; built apart, their two more programs cost about 0.14 s of every
+# process's first render with PoCL's cache filled: docs/experiments.md).
+PROGRAM_FILES = {
+    "layout": ("layout",),
+    "subdivide": ("bound_split", "leaf_sort", "write_leaves"),
+    "sample": ("sample",),
+    "shade": ("shade",),
+}
+
+# Which defines each kernel file reads (its head comment documents them); a program reads its files'.
+FILE_DEFINES = {
     "layout": (),
     "bound_split": ("MAX_LEVEL", "MAX_EYE_SPLITS", "STALL_LEVEL", "LEAF_SIZE", "LEAF_CATMULL", "REFINE", "FOLD_FLAT",
                     "PINCH", "SUBDIVISION", "SORT_TILE", "TARGET_CLWB"),
@@ -34,6 +44,8 @@ PROGRAM_DEFINES = {
     "sample": ("LEAF_SAMPLES", "ZBUF_ATOMIC64", "TARGET_CLWB"),
     "shade": ("REFINE", "TARGET_CLWB", "SORT_TILE", "ZBUF_ATOMIC64", "N_DISTANT", "N_POINT", "HAS_SPECULAR", "SPECULAR_POWER", "SPECULAR_CUTOFF", "TWO_SIDED", "AOV_NORMAL", "AOV_UV"),
 }
+PROGRAM_DEFINES = {p: tuple(dict.fromkeys(k for f in files for k in FILE_DEFINES[f]))
+                   for p, files in PROGRAM_FILES.items()}
 
 
 class DeviceError(RuntimeError):
@@ -182,6 +194,11 @@ def _make_build_options(name, defines):
 
 
 def program_source(name):
+    """The source of a program (PROGRAM_FILES): its kernel files one after the other."""
+    return "\n".join(file_source(f) for f in PROGRAM_FILES[name])
+
+
+def file_source(name):
     path = kernel_dir() / f"{name}.cl"
     # The line marker makes compiler messages point at the real file.
     return f'#line 1 "{path}"\n' + path.read_text(encoding="utf-8")
@@ -208,7 +225,7 @@ _built = {}   # (context, program name, build options) -> cl.Program: a build co
 
 
 def build_program(ctx, name, defines):
-    """kernels/<name>.cl built for these defines, once per context and defines."""
+    """The program `name` (PROGRAM_FILES) built for these defines, once per context and defines."""
     options = build_options(name, defines)
     key = (ctx.int_ptr, name, tuple(options))
     prog = _built.get(key)
@@ -216,7 +233,7 @@ def build_program(ctx, name, defines):
         try:
             prog = cl.Program(ctx, program_source(name)).build(options=options)
         except cl.Error as e:
-            raise DeviceError(f"kernels/{name}.cl failed to build on {describe(ctx.devices[0])} "
+            raise DeviceError(f"kernels/{'.cl, '.join(PROGRAM_FILES[name])}.cl failed to build on {describe(ctx.devices[0])} "
                               f"with options {' '.join(options)}:\n{e}") from None
         _built[key] = prog
     return prog

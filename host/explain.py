@@ -223,7 +223,8 @@ def _preprocessor(cpp):
 
 
 def preprocess(name, options, cpp=None):
-    """(command line, preprocessed source or None, error) of kernels/<name>.cl with these build options."""
+    """(command line, preprocessed source or None, error) of program `name` (its kernel files,
+    device.PROGRAM_FILES) with these build options."""
     from . import device as devmod
     cmd, extra = _preprocessor(cpp)
     if cmd is None:
@@ -250,7 +251,8 @@ def explain(scene, options, source=False, cpp=None):
     info = {"scene": scene.path, "device": label,
             "features": [{"feature": f, "value": v, "why": w} for f, v, w in features(scene, options, defines, zreason)],
             "defines": {k: (int(v) if isinstance(v, bool) else v) for k, v in defines.items()},
-            "programs": {name: {"reads": list(devmod.PROGRAM_DEFINES[name]), "build_options": opts}
+            "programs": {name: {"files": [f + ".cl" for f in devmod.PROGRAM_FILES[name]],
+                                "reads": list(devmod.PROGRAM_DEFINES[name]), "build_options": opts}
                          for name, opts in build.items()},
             "caches": caches(dev, build)}
     if source:
@@ -268,8 +270,8 @@ def text(info):
     L += ["", "defines (patchcl.device.kernel_defines)"]
     L += [f"  {k:<16} {_format(v) if not isinstance(v, int) or isinstance(v, bool) else v}"
           for k, v in info["defines"].items()]
-    L += ["", "build options per kernel file (patchcl.device.build_options)"]
-    L += [f"  {name + '.cl':<15} {' '.join(p['build_options'])}" for name, p in info["programs"].items()]
+    L += ["", "build options per program and its kernel files (patchcl.device.build_options)"]
+    L += [f"  {name:<11} ({', '.join(p['files'])}) {' '.join(p['build_options'])}" for name, p in info["programs"].items()]
     c = info["caches"]
     L += ["", "program caches",
           f"  in process   {c['in_process']['where']} ({c['in_process']['entries_now']} entries now)"]
@@ -289,7 +291,7 @@ def text(info):
     for name, prog in info["programs"].items():
         if "preprocessed_with" not in prog and "source_error" not in prog:
             continue
-        L += ["", f"==== kernels/{name}.cl preprocessed with: {prog['preprocessed_with']} "
+        L += ["", f"==== program {name} ({', '.join(prog['files'])}) preprocessed with: {prog['preprocessed_with']} "
                   "(a C preprocessor with the build's -D/-I options; the OpenCL compiler does not expose its own) ===="]
         L.append(prog.get("source") or f"failed: {prog.get('source_error')}")
     return "\n".join(L)

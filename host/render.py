@@ -208,7 +208,7 @@ class Renderer:
         self._buffers = {}   # role -> cl.Buffer, kept between frames
 
     def kernels(self, name, defines):
-        """The kernels of kernels/<name>.cl built for these defines: kernels(...).shade."""
+        """The kernels of program `name` (device.PROGRAM_FILES) built for these defines."""
         key = (name, tuple(devmod.build_options(name, defines)))
         k = self._kernels.get(key)
         if k is None:
@@ -259,12 +259,11 @@ class Renderer:
         ctx, queue = self.context, self.queue
         defines = devmod.kernel_defines(scene, options, atomic64, cpu=cpu,
                                         relaxed=devmod.has_relaxed_loads(dev), clwb=devmod.adds_clwb(dev))
-        programs = {name: self.kernels(name, defines)
-                    for name in ("bound_split", "leaf_sort", "write_leaves", "sample", "shade")}
+        programs = {name: self.kernels(name, defines) for name in ("subdivide", "sample", "shade")}
         programs["atomic64"] = atomic64
         programs["owned_tiles"] = defines["OWNED_TILES"]
         programs["sort_tile"] = defines["SORT_TILE"]
-        limit = devmod.kernel_work_group_limit(programs["bound_split"].bound_split, dev)
+        limit = devmod.kernel_work_group_limit(programs["subdivide"].bound_split, dev)
         if options.work_group_size > limit:
             raise RenderError(f"work_group_size {options.work_group_size}: the subdivision kernel allows at most "
                               f"{limit} on {devmod.describe(dev)}")

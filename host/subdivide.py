@@ -207,14 +207,14 @@ def subdivide(renderer, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf
     roots = root_items(n_patches, stats.root_level)   # kept alive until the first counter read
     stats.events.append(("upload", cl.enqueue_copy(queue, pool_g, roots, is_blocking=False)))
 
-    bound_split = programs["bound_split"].bound_split
+    bound_split = programs["subdivide"].bound_split
     bucket_count, bucket_scan, bucket_scatter, bucket_sort = (
-        getattr(programs["leaf_sort"], "bucket_" + name) for name in ("count", "scan", "scatter", "sort"))
+        getattr(programs["subdivide"], "bucket_" + name) for name in ("count", "scan", "scatter", "sort"))
     scan_group = bucket_scan.get_work_group_info(cl.kernel_work_group_info.COMPILE_WORK_GROUP_SIZE, ctx.devices[0])[0]
     if owned:
-        write_tiles = programs["write_leaves"].write_tiles
+        write_tiles = programs["subdivide"].write_tiles
     else:
-        write_leaves = programs["write_leaves"].write_leaves
+        write_leaves = programs["subdivide"].write_leaves
         commit = programs["sample"].commit
         payload_min = None if programs["atomic64"] else programs["sample"].payload_min
     wg = options.work_group_size

@@ -1,4 +1,5 @@
-/* Target features for the whole kernel file, included first; the file ends with
+/* Target features for the whole kernel file, included first by each kernel file (no include
+   guard: a program built from several files pushes once per file), which ends with
        #if TARGET_CLWB
        #pragma clang attribute pop
        #endif
@@ -13,9 +14,6 @@
                       (docs/architecture.md, "PoCL's builtins"). The host sets it for PoCL CPU
                       devices only, where the CPU has CLWB, so no instruction the CPU lacks can
                       appear. */
-#ifndef PATCHCL_TARGET_H
-#define PATCHCL_TARGET_H
 #if TARGET_CLWB
 #pragma clang attribute push (__attribute__((target("clwb"))), apply_to = function)
-#endif
 #endif

@@ -370,7 +370,7 @@ def test_leaf_buckets_match_a_numpy_sort(teapot):
     ctx = patchcl.device.shared_context(dev)
     queue = cl.CommandQueue(ctx)
     defines = patchcl.device.kernel_defines(teapot, patchcl.RenderOptions(), True, cpu=True)
-    prog = patchcl.device.build_program(ctx, "leaf_sort", defines)
+    prog = patchcl.device.build_program(ctx, "subdivide", defines)
     rng = np.random.default_rng(3)
     n_tiles = 700
     tile = np.concatenate([rng.integers(0, n_tiles, 20000), np.full(5000, 123)]).astype(np.uint64)

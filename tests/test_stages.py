@@ -78,9 +78,9 @@ def stage(teapot):
     queue = cl.CommandQueue(ctx)
     defines = devmod.kernel_defines(teapot, patchcl.RenderOptions(), devmod.has_atomic64(dev),
                                     cpu=bool(dev.type & cl.device_type.CPU), clwb=devmod.adds_clwb(dev))
-    build = lambda name, harness: cl.Program(ctx, devmod.program_source(name) + harness).build(
-        options=devmod.build_options(name, defines))
-    return ctx, queue, {"refine": build("write_leaves", _REFINE_HARNESS), "classify": build("bound_split", _CLASSIFY_HARNESS)}
+    prog = cl.Program(ctx, devmod.program_source("subdivide") + _REFINE_HARNESS + _CLASSIFY_HARNESS).build(
+        options=devmod.build_options("subdivide", defines))
+    return ctx, queue, {"refine": prog, "classify": prog}
 
 
 def _leaf_nets(teapot, size, level, rng, count):
