@@ -27,8 +27,8 @@ POCL_PLATFORM = "Portable Computing Language"
 PROGRAM_FILES = {
     "layout": ("layout",),
     "subdivide": ("bound_split", "leaf_sort", "write_leaves"),
-    "sample": ("sample",),
-    "shade": ("shade",),
+    "commit": ("commit",),
+    "shade": ("frame", "shade"),
 }
 
 # Which defines each kernel file reads (its head comment documents them); a program reads its files'.
@@ -41,7 +41,8 @@ FILE_DEFINES = {
                      "FOLD_STARTS_T", "SUBDIVISION", "OWNED_TILES", "SORT_TILE", "ZBUF_ATOMIC64", "ZBUF_RELAXED_LOAD",
                      "TARGET_CLWB", "N_DISTANT", "N_POINT", "HAS_SPECULAR", "SPECULAR_POWER", "SPECULAR_CUTOFF",
                      "TWO_SIDED", "AOV_NORMAL", "AOV_UV"),
-    "sample": ("LEAF_SAMPLES", "ZBUF_ATOMIC64", "TARGET_CLWB"),
+    "commit": ("LEAF_SAMPLES", "ZBUF_ATOMIC64", "TARGET_CLWB"),
+    "frame": ("SORT_TILE", "AOV_NORMAL", "AOV_UV", "TARGET_CLWB"),
     "shade": ("REFINE", "TARGET_CLWB", "SORT_TILE", "ZBUF_ATOMIC64", "N_DISTANT", "N_POINT", "HAS_SPECULAR", "SPECULAR_POWER", "SPECULAR_CUTOFF", "TWO_SIDED", "AOV_NORMAL", "AOV_UV"),
 }
 PROGRAM_DEFINES = {p: tuple(dict.fromkeys(k for f in files for k in FILE_DEFINES[f]))

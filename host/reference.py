@@ -169,7 +169,7 @@ def refine_samples(X, Y, W, sx, sy, near, folds=None, iterations=REFINE_ITERATIO
 
 
 def subdivide(scene, width, height, max_level=30, max_eye_splits=48, leaf_size=None, refine=None):
-    """Catmull subdivision of the scene into a z-buffer (kernels/bound_split.cl + sample.cl);
+    """Catmull subdivision of the scene into a z-buffer (kernels/bound_split.cl, leaf_sort.cl, write_leaves.cl, commit.cl);
     leaf_size and refine default to RenderOptions' defaults."""
     from .options import RenderOptions
     leaf_size = float(np.float32(RenderOptions.leaf_size if leaf_size is None else leaf_size))  # as the kernels see it

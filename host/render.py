@@ -1,10 +1,13 @@
 """patchcl.render: one frame, from a scene to numpy arrays and statistics.
 
-The stages, each owned by a host module mirroring a kernel file:
+Renderer owns a device's queue, kernels and buffers; render() is the one-call form on it. The
+stages, each launched by a host module (docs/architecture.md maps them to the thesis):
   patches.py   world patches -> raster-homogeneous (X, Y, W) and eye-relative world, float64 -> float32
-  subdivide.py kernels/bound_split.cl + sample.cl: Catmull subdivision into the 64-bit z-buffer
-  shade.py     kernels/shade.cl, shading.h: the outputs; on CPUs write_tiles shades each sample it
-               wins at once (after clear_frame), elsewhere shade reads each pixel's winning record
+  subdivide.py kernels/bound_split.cl, leaf_sort.cl, write_leaves.cl (one program) and commit.cl:
+               Catmull subdivision, the leaf sort and the leaf writes into the 64-bit z-buffer
+  shade.py     kernels/frame.cl and shade.cl (one program), shading.h: the frame's clear (CPUs, where
+               write_tiles shades each sample it wins), or the deferred shading of each pixel's
+               winning record (GPUs)
 """
 from dataclasses import dataclass, field
 import math
@@ -259,7 +262,7 @@ class Renderer:
         ctx, queue = self.context, self.queue
         defines = devmod.kernel_defines(scene, options, atomic64, cpu=cpu,
                                         relaxed=devmod.has_relaxed_loads(dev), clwb=devmod.adds_clwb(dev))
-        programs = {name: self.kernels(name, defines) for name in ("subdivide", "sample", "shade")}
+        programs = {name: self.kernels(name, defines) for name in ("subdivide", "commit", "shade")}
         programs["atomic64"] = atomic64
         programs["owned_tiles"] = defines["OWNED_TILES"]
         programs["sort_tile"] = defines["SORT_TILE"]

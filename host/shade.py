@@ -1,4 +1,4 @@
-"""Host side of kernels/shade.cl and kernels/shading.h: materials and lights to the device, the
+"""Host side of the shade program (kernels/frame.cl, shade.cl) and kernels/shading.h: materials and lights to the device, the
 output buffers (only those a render asks for), the frame's clear (CPUs, where write_tiles shades)
 or the deferred shading pass (GPUs), and the outputs read back."""
 import numpy as np

@@ -1,4 +1,5 @@
-"""Host side of kernels/bound_split.cl and kernels/sample.cl: the worklist and the z-buffer.
+"""Host side of the subdivide program (kernels/bound_split.cl, leaf_sort.cl, write_leaves.cl) and
+kernels/commit.cl: the worklist, the leaf list and the z-buffer.
 
 The worklist lives in one pool buffer inside the memory budget. Live items form a stack of
 segments, one per level in flight. The host pops the top segment and processes a chunk of at most
@@ -215,8 +216,8 @@ def subdivide(renderer, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf
         write_tiles = programs["subdivide"].write_tiles
     else:
         write_leaves = programs["subdivide"].write_leaves
-        commit = programs["sample"].commit
-        payload_min = None if programs["atomic64"] else programs["sample"].payload_min
+        commit = programs["commit"].commit
+        payload_min = None if programs["atomic64"] else programs["commit"].payload_min
     wg = options.work_group_size
     item = WORK_ITEM.itemsize
     counters = np.zeros(4, dtype=np.uint32)

@@ -1,16 +1,15 @@
-/* The outputs (thesis chapter 5). shade (deferred, where the leaves leave hit records: GPUs): one
-   work-item per pixel reads the z-buffer's winning record and shades it once with Phong's model
+/* Shading, the last stage of the GPUs' path (thesis chapter 5): shade, deferred where the leaves
+   leave hit records (write_leaves.cl, then commit.cl): one work-item per pixel reads the z-buffer's
+   winning record and shades it once with Phong's model
    (shading.h; two-sided: the normal is turned towards the viewer for shading only). With
-   refinement the record holds the world normal (bound_split.cl evaluates the patch at the hit, in
+   refinement the record holds the world normal (write_leaves.cl evaluates the patch at the hit, in
    lanes) and the point is the sample's ray at the key's depth; where the record has no normal (a
    collapsed edge) the normal is the patch's there, and without refinement the original patch is
-   evaluated at the hit's (u, v) for both. clear_frame (CPUs, where write_tiles shades the samples
-   it wins at once): the z-buffer's written mask reset (zbuffer.h: ZBUF_MASK) and the background
-   in every output.
-   At one sample per pixel the resolve stage is this write; a filter comes with anti-aliasing.
+   evaluated at the hit's (u, v) for both. (The CPUs' path shades in write_tiles, after frame.cl's
+   clear.) In: the z-buffer, the hit records, the world patches. Out: the output planes.
 
    Compile-time constants (host/device.py: kernel_defines):
-     REFINE        0|1   the leaves were refined (bound_split.cl): the hit lies on the sample's ray
+     REFINE        0|1   the leaves were refined (write_leaves.cl): the hit lies on the sample's ray
      N_DISTANT, N_POINT, HAS_SPECULAR, SPECULAR_POWER, SPECULAR_CUTOFF, TWO_SIDED, AOV_NORMAL,
      AOV_UV        see shading.h
      SORT_TILE, TARGET_CLWB  see zbuffer.h (ZBUF_INDEX), target.h */
@@ -18,8 +17,11 @@
 #include "records.h"
 #include "bezier.h"
 #include "zbuffer.h"
+#ifndef PATCHCL_SCALAR_LANES  /* once per program: frame.cl and shade.cl are built together */
+#define PATCHCL_SCALAR_LANES
 typedef float lanes;
 typedef int lane_mask;
+#endif
 #include "shading.h"
 
 __kernel void shade(
@@ -59,37 +61,6 @@ __kernel void shade(
     const material m = materials[patch_material[r.patch]];
     lanes3 col = shade_points(&sh, &m, P, splat3(n));
     write_pixel(&o, s, (float3)(col.x, col.y, col.z), Z, n, r.patch, u, v);
-}
-
-/* The frame before the leaves are written (CPUs): every sample not written (the z-buffer's mask,
-   zbuffer.h: ZBUF_MASK; the keys themselves are not touched) and every pixel the background; a
-   work-item per run of 8 pixels of a row, in vector stores, non-temporal on x86 CPUs (shading.h:
-   STORE8). Those are weakly ordered: each work-group (one thread) ends with one store fence, not
-   one per row. */
-__kernel void clear_frame(
-    __global ulong* zbuf,                    /* out: the z-buffer's mask (zbuffer.h: ZBUF_MASK) */
-    float4 background,                       /* colour of empty pixels */
-    uint width, uint height,
-    OUTPUT_ARGS)
-{
-    uint x0 = 8u * get_global_id(0), y = get_global_id(1);
-    if (x0 < width && y < height) {
-        const frame_outputs o = OUTPUTS_FROM_ARGS;
-        uint tiles_x = (width + SORT_TILE - 1u) / SORT_TILE;
-        for (uint i = x0; i < min(x0 + 8u, width); ++i)  /* the mask words starting in the run */
-            if (i % ZBUF_MASK_RUN == 0u)
-                ZBUF_MASK(zbuf, width, height)[ZBUF_INDEX(i, y, tiles_x) / ZBUF_MASK_RUN] = 0u;
-        if (x0 + 8u <= width)
-            write_background8(&o, y * width + x0, background.xyz);
-        else
-            for (uint i = x0; i < width; ++i)
-                write_background(&o, y * width + i, background.xyz);
-    }
-#if NONTEMPORAL_STORES
-    barrier(CLK_GLOBAL_MEM_FENCE);
-    if (get_local_id(0) == 0 && get_local_id(1) == 0)
-        __builtin_ia32_sfence();
-#endif
 }
 
 #if TARGET_CLWB

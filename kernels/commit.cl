@@ -1,11 +1,12 @@
-/* The z-buffer's record pass (thesis chapter 5): after a chunk of leaves has written its keys,
+/* The z-buffer's record pass, the GPUs' path (thesis chapter 5): after a chunk of leaves has written its keys,
    each sample whose key a leaf of the chunk holds stores that leaf's hit record (patch, (u, v),
    levels) for the deferred shading pass. A later chunk's nearer leaf overwrites both.
 
-   Only where the leaves are written with atomics (OWNED_TILES 0, bound_split.cl: write_leaves);
-   write_tiles shades the samples it wins itself.
+   Only where the leaves are written with atomics (OWNED_TILES 0, write_leaves.cl: write_leaves);
+   write_tiles shades the samples it wins itself. In: the leaf slots, the z-buffer. Out: the hit
+   records (for shade.cl).
 
-   Compile-time constants: LEAF_SAMPLES (slots per chunk item, see bound_split.cl), ZBUF_ATOMIC64
+   Compile-time constants: LEAF_SAMPLES (slots per chunk item, see write_leaves.cl), ZBUF_ATOMIC64
    (see zbuffer.h), TARGET_CLWB (see target.h). */
 #include "target.h"
 #include "records.h"
