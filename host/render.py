@@ -247,7 +247,7 @@ class Renderer:
         t0 = time.perf_counter()
         view = make_view(scene.camera, width, height)
         fov_key = _at(scene, "camera.fov_y")
-        if not view.focal_px < float(np.finfo(np.float32).max) / max(width, height):
+        if not view.focal_px < FLOAT32_MAX / max(width, height):
             raise RenderError(f"{fov_key}: {scene.camera.fov_y:g} degrees: the focal length, {view.focal_px:g} "
                               f"pixels, is beyond float32 range")
         pieces = make_pieces(scene.patches, view)
