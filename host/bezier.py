@@ -16,7 +16,7 @@ SORT_TILE = 32
 # With refine on, a sample is a hit where Newton's residual is at most this many samples.
 REFINE_TOL = 1e-3
 
-# kernels/bound_split.cl's leaf test and Newton (documented at their use there).
+# The leaf test (kernels/bound_split.cl) and Newton (refine.h, write_leaves.cl), documented at their use.
 FOLD_FLAT = 1e-5          # net_folds: a net triangle this flat (of its edges' product) has no side
 PINCH = 1.0 / 64          # net_pinched: a boundary curve this short against the bound is pinched
 EDGE_TOL = 1e-5           # a root this far (of the leaf) outside its rectangle is still its own

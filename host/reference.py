@@ -112,12 +112,12 @@ def net_pinched(x, y, size):
     return (extent <= PINCH * size[:, None]).any(1)
 
 
-REFINE_STOP = REFINE_TOL / 64  # bound_split.cl: a residual this small (samples) needs no more steps
+REFINE_STOP = REFINE_TOL / 64  # refine.h: a residual this small (samples) needs no more steps
 
 
 def refine_samples(X, Y, W, sx, sy, near, folds=None, iterations=REFINE_ITERATIONS):
     """Newton on the leaf nets (X, Y, W: (N, 16)) for the (s, t) projecting onto samples (sx, sy)
-    (bound_split.cl: linear_start, refine8): from the net linearised at the centre, stopping on a
+    (refine.h: linear_start, refine8): from the net linearised at the centre, stopping on a
     residual below REFINE_STOP, after a step below 1e-4, or from the fourth point on outside the
     rectangle by 3/4 of it. Where folds (N,) is set, 8 starts and the nearest hit (write_leaf).
     Returns (hit, s, t, depth, residual in samples); s, t clamped onto the leaf."""
