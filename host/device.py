@@ -191,7 +191,9 @@ _build_options = {}   # (program, defines) -> its build options, formatted once 
 
 def _make_build_options(name, defines):
     std = ["-cl-std=CL3.0"] if "ZBUF_RELAXED_LOAD" in PROGRAM_DEFINES[name] and defines["ZBUF_RELAXED_LOAD"] else []
-    return [f"-D{k}={_format(defines[k])}" for k in PROGRAM_DEFINES[name]] + std + ["-I", str(kernel_dir())]
+    # -cl-kernel-arg-info: the host sets arguments by the names the kernels give them (KernelArgs)
+    return ([f"-D{k}={_format(defines[k])}" for k in PROGRAM_DEFINES[name]] + std
+            + ["-cl-kernel-arg-info", "-I", str(kernel_dir())])
 
 
 def program_source(name):
@@ -240,11 +242,10 @@ def build_program(ctx, name, defines):
     return prog
 
 
-def launch(queue, kernel, global_size, local_size, *args):
-    """Enqueue kernel(*args) on global_size x local_size work-items; returns its event. The same
-    as pyopencl's kernel(queue, ...) call, without its per-launch host overhead (docs/experiments.md)."""
-    set_args(kernel, *args)
-    return cl.enqueue_nd_range_kernel(queue, kernel, global_size, local_size)
+def release(hold):
+    """Let a queue held behind the user event `hold` run (idempotent)."""
+    if hold.command_execution_status != cl.command_execution_status.COMPLETE:
+        hold.set_status(cl.command_execution_status.COMPLETE)
 
 
 _typed = {}   # id(kernel) -> the kernel, whose scalar argument types are declared (set_args)
@@ -262,6 +263,35 @@ def set_args(kernel, *args):
                                       for a in args])
         _typed[id(kernel)] = kernel   # kept alive: no other kernel can take its id
     kernel.set_args(*args)
+
+
+class KernelArgs:
+    """A kernel's arguments for a frame, by the names its source gives its parameters (read from the
+    kernel: programs are built with -cl-kernel-arg-info): set(name=value, ...) changes some and
+    sets them all again in one typed call (set_args). Every scalar is given at construction (its
+    type is fixed then: a placeholder until the launch's value); a buffer not yet given is None."""
+
+    def __init__(self, kernel, **values):
+        self.kernel = kernel
+        names = _arg_names.get(kernel.int_ptr)
+        if names is None:
+            names = _arg_names[kernel.int_ptr] = {
+                kernel.get_arg_info(i, cl.kernel_arg_info.NAME): i for i in range(kernel.num_args)}
+        self.index = names
+        self.values = [None] * len(names)
+        self.set(**values)
+
+    def set(self, **values):
+        for name, value in values.items():
+            i = self.index.get(name)
+            if i is None:
+                raise TypeError(f"kernel {self.kernel.function_name} has no parameter {name!r} "
+                                f"(it has {', '.join(self.index)})")
+            self.values[i] = value
+        set_args(self.kernel, *self.values)
+
+
+_arg_names = {}   # cl.Kernel -> {parameter name: index}
 
 
 def check_layout(ctx, queue):

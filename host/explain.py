@@ -229,7 +229,7 @@ def preprocess(name, options, cpp=None):
     cmd, extra = _preprocessor(cpp)
     if cmd is None:
         return None, None, "no C preprocessor found (cpp, gcc or clang); give one with --cpp"
-    argv = [cmd, *extra, *options, "-"]
+    argv = [cmd, *extra, *(o for o in options if not o.startswith("-cl-")), "-"]   # -D and -I only
     try:
         p = subprocess.run(argv, input=devmod.program_source(name), capture_output=True, text=True, timeout=60)
     except (OSError, subprocess.TimeoutExpired) as e:

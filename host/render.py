@@ -26,7 +26,7 @@ from .options import AOV_NAMES, RenderOptions
 from .patches import PIECE_RATIO, RangeError, make_pieces, to_clip, to_world
 from .records import HIT_RECORD
 from .scene import FLOAT32_MAX
-from .shade import clear_frame, host_unified, output_planes, read_outputs, shade, shading_args
+from .shade import FrameClear, host_unified, output_planes, read_outputs, shade, shading_args
 from .subdivide import RenderError, collect_counts, subdivide, worklist_bytes
 
 MAX_FRAME_BYTES_FRACTION = 0.5  # of the device's global memory, for the frame buffers
@@ -276,11 +276,7 @@ class Renderer:
         # The queue is held until the first launch is enqueued (subdivide calls start): on 2 cores this
         # thread gets no core while PoCL's two threads run a kernel, so the clear, enqueued early, had
         # kept it from enqueueing the rest until the clear was done.
-        gate = cl.UserEvent(ctx)
-
-        def start():
-            if gate.command_execution_status != cl.command_execution_status.COMPLETE:
-                gate.set_status(cl.command_execution_status.COMPLETE)
+        hold = cl.UserEvent(ctx)
 
         try:
             clip_np = to_clip(pieces.ctrl, view, xyw=pieces.xyw)
@@ -291,7 +287,7 @@ class Renderer:
             raise ValueError(f"{where}: patch {patch} lies beyond float32 range from the eye (camera.eye "
                              f"{[float(c) for c in view.eye]}) once projected; {e.count} pieces do") from None
         try:
-            cl.enqueue_barrier(queue, wait_for=[gate])
+            cl.enqueue_barrier(queue, wait_for=[hold])
             world_np = to_world(pieces.ctrl, view)
             mf = cl.mem_flags
             events = []
@@ -303,18 +299,16 @@ class Renderer:
             zbuf_g = self.buffer("zbuf", memory.zbuffer_bytes(width, height, defines["SORT_TILE"], owned))
             images, outputs_g = output_planes(self, defines, width, height)
             zrec_g = None if owned else self.buffer("zrec", HIT_RECORD.itemsize * tiled)
-            if owned:   # enqueued by subdivide, behind the first launch
-                clear = lambda: clear_frame(queue, programs["shade"], zbuf_g, scene, width, height, outputs_g)
-            else:
-                clear = lambda: cl.enqueue_fill_buffer(queue, zbuf_g, np.uint8(0xFF), 0, 8 * tiled)
+            # enqueued by subdivide, behind the first launch
+            clear = FrameClear(queue, programs["shade"], zbuf_g, scene, width, height, outputs_g, owned, tiled)
             world_g = cl.Buffer(ctx, mf.READ_ONLY, max(1, world_np.nbytes))
             if len(world_np):
                 events.append(("upload", cl.enqueue_copy(queue, world_g, world_np, is_blocking=False)))
             shading = shading_args(ctx, scene, pieces, view)
             sub = subdivide(self, programs, clip_g, world_g, len(clip_np), width, height, view.near,
-                            zbuf_g, zrec_g, shading + tuple(outputs_g.values()), options, clear, start)
+                            zbuf_g, zrec_g, {**shading, **outputs_g}, options, clear, hold)
         except BaseException:
-            start()
+            devmod.release(hold)
             queue.finish()   # the clear writes into the result arrays (zero-copy): not freed under it
             raise
         if not owned:

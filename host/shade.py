@@ -4,7 +4,7 @@ or the deferred shading pass (GPUs), and the outputs read back."""
 import numpy as np
 import pyopencl as cl
 
-from .device import kernel_work_group_limit, launch
+from .device import KernelArgs, kernel_work_group_limit
 from .records import MATERIAL
 
 
@@ -58,7 +58,8 @@ def output_planes(renderer, defines, w, h):
 
 
 def shading_args(ctx, scene, pieces, view):
-    """The kernels' SHADING_ARGS (kernels/shading.h) for a frame: materials and lights on the device."""
+    """The kernels' SHADING_ARGS (kernels/shading.h) for a frame, by parameter name: materials and
+    lights on the device."""
     mf = cl.mem_flags
 
     def upload(array):
@@ -69,9 +70,11 @@ def shading_args(ctx, scene, pieces, view):
 
     ambient, lights = light_records(scene.lights, view.eye)
     axes = [np.append(row, 0.0).astype(np.float32) for row in view.camera_from_world[:3, :3]]
-    return (upload(scene.patch_material[pieces.patch].astype(np.uint32)), upload(material_records(scene.materials)),
-            upload(lights), np.int32(sum(l.kind == "distant" for l in scene.lights)),
-            np.int32(sum(l.kind == "point" for l in scene.lights)), ambient, np.float32(view.focal_px), *axes)
+    return dict(patch_material=upload(scene.patch_material[pieces.patch].astype(np.uint32)),
+                materials=upload(material_records(scene.materials)), lights=upload(lights),
+                n_distant=np.int32(sum(l.kind == "distant" for l in scene.lights)),
+                n_point=np.int32(sum(l.kind == "point" for l in scene.lights)), ambient=ambient,
+                focal=np.float32(view.focal_px), right=axes[0], up=axes[1], back=axes[2])
 
 
 def _background(scene):
@@ -80,12 +83,22 @@ def _background(scene):
     return background
 
 
-def clear_frame(queue, program, zbuf_g, scene, w, h, buffers):
-    """The z-buffer's written mask reset (kernels/zbuffer.h: ZBUF_MASK; the keys are left as they
-    are) and every pixel the background, where write_tiles shades as it writes. Returns the
+class FrameClear:
+    """The frame stage before the leaves are written (kernels/frame.cl): where write_tiles owns the
+    tiles, the z-buffer's written mask reset (kernels/zbuffer.h: ZBUF_MASK; the keys are left as
+    they are) and every pixel the background; elsewhere the keys set empty. enqueue() returns the
     launch's event."""
-    return launch(queue, program.clear_frame, (-(-w // 8), h), None, zbuf_g, _background(scene), np.uint32(w),
-                  np.uint32(h), *buffers.values())
+
+    def __init__(self, queue, program, zbuf_g, scene, w, h, buffers, owned, tiled):
+        self.queue, self.w, self.h, self.zbuf_g, self.owned, self.tiled = queue, w, h, zbuf_g, owned, tiled
+        if owned:
+            self.args = KernelArgs(program.clear_frame, zbuf=zbuf_g, background=_background(scene),
+                                   width=np.uint32(w), height=np.uint32(h), **buffers)
+
+    def enqueue(self):
+        if not self.owned:
+            return cl.enqueue_fill_buffer(self.queue, self.zbuf_g, np.uint8(0xFF), 0, 8 * self.tiled)
+        return cl.enqueue_nd_range_kernel(self.queue, self.args.kernel, (-(-self.w // 8), self.h), None)
 
 
 def shade(queue, program, zbuf_g, zrec_g, world_g, scene, w, h, shading, buffers):
@@ -94,8 +107,9 @@ def shade(queue, program, zbuf_g, zrec_g, world_g, scene, w, h, shading, buffers
     kmax = kernel_work_group_limit(program.shade, queue.device)
     lx = min(16, kmax)
     ly = max(1, min(4, kmax // lx))
-    return launch(queue, program.shade, (-(-w // lx) * lx, -(-h // ly) * ly), (lx, ly), zbuf_g, zrec_g, world_g,
-                  _background(scene), np.uint32(w), np.uint32(h), *shading, *buffers.values())
+    args = KernelArgs(program.shade, zbuf=zbuf_g, zrec=zrec_g, patches=world_g, background=_background(scene),
+                      width=np.uint32(w), height=np.uint32(h), **shading, **buffers)
+    return cl.enqueue_nd_range_kernel(queue, args.kernel, (-(-w // lx) * lx, -(-h // ly) * ly), (lx, ly))
 
 
 def read_outputs(queue, result, buffers):

@@ -31,7 +31,7 @@ import time
 import numpy as np
 import pyopencl as cl
 
-from .device import leaf_samples, set_args
+from .device import KernelArgs, leaf_samples, release
 from .records import EXTRA_STATS, LEAF_RECORD, LEAF_SLOT, STAT_NAMES, WORK_ITEM, root_items, root_level
 
 PROGRESS_SECONDS = 0.5  # --progress prints at most this often
@@ -140,14 +140,14 @@ def compaction(segments):
 
 
 def subdivide(renderer, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf_g, zrec_g, frame_args, options,
-              clear, start):
+              clear, hold):
     """Run Catmull subdivision of every patch into the z-buffer (zbuf_g: ws*hs keys, zrec_g: hit
     records for commit, None where write_tiles shades as it writes); clip_g and world_g: the patches
     raster-homogeneous and in world axes (for the normals); frame_args: write_tiles' SHADING_ARGS and
-    OUTPUT_ARGS (kernels/shading.h); clear(): enqueues the frame's clear and returns its event (behind
-    the first launch, which reads neither the z-buffer nor the outputs); start(): lets the queue,
-    held by the caller, run (once the first launch, the clear and the first counter read are
-    enqueued, so that they run back to back).
+    OUTPUT_ARGS (kernels/shading.h) by parameter name; clear: the frame's clear (shade.FrameClear),
+    enqueued behind the first launch, which reads neither the z-buffer nor the outputs; hold: the
+    user event the caller holds the queue behind, released (device.release) once the first launch,
+    the clear and the first counter read are enqueued, so that they run back to back.
 
     Returns SubdivisionStats. Raises BudgetError if the budget holds less than the work needs."""
     ctx, queue = renderer.context, renderer.queue
@@ -175,8 +175,8 @@ def subdivide(renderer, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf
     stats.pool_capacity = capacity
     stats.counts = dict.fromkeys(STAT_NAMES, 0)
     if n_patches == 0:
-        stats.events.append(("clear", clear()))
-        start()
+        stats.events.append(("clear", clear.enqueue()))
+        release(hold)
         return stats
 
     mf = cl.mem_flags
@@ -223,49 +223,41 @@ def subdivide(renderer, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf
     counters = np.zeros(4, dtype=np.uint32)
     appended = listed = halves = quarters = 0
     u32 = np.uint32
-    # Each kernel's arguments for the frame, kept here: a change sets them all again, in one typed
-    # call (device.set_args).
-    args = {}
-
-    def bind(kernel, *values):
-        args[kernel] = list(values)
-        set_args(kernel, *values)
-
-    def rebind(kernel, changes):
-        """changes: {argument index: new value}."""
-        for i, v in changes.items():
-            args[kernel][i] = v
-        set_args(kernel, *args[kernel])
-
-    bind(bound_split, clip_g, pool_g, u32(0), u32(0), u32(0), appended_g, u32(0), u32(capacity),
-         leaves_g, keys_g, stats_g, u32(ws), u32(hs), np.float32(near))
-
-    def set_leaf_args():
-        """The leaf kernels' arguments for the frame."""
-        bind(bucket_count, keys_g, u32(0), tile_count_g, rank_g)
-        bind(bucket_scan, tile_count_g, u32(n_tiles), tile_start_g, tile_end_g)
-        bind(bucket_scatter, keys_g, u32(0), tile_start_g, rank_g, tile_keys_g)
-        bind(bucket_sort, tile_keys_g, tile_start_g, tile_end_g, u32(n_tiles))
-        if owned:
-            bind(write_tiles, clip_g, leaves_g, tile_keys_g, tile_start_g, tile_end_g, u32(0), u32(0), u32(band), zbuf_g,
-                 stats_g, u32(ws), u32(hs), np.float32(near), world_g, *frame_args)
-            return
-        bind(write_leaves, clip_g, leaves_g, tile_keys_g, u32(0), u32(0), None, zbuf_g, stats_g, u32(ws),
-             u32(hs), np.float32(near), world_g)
-        bind(commit, leaves_g, tile_keys_g, u32(0), u32(0), None, zbuf_g, zrec_g)
+    # Each kernel's arguments for the frame, by parameter name (device.KernelArgs: a change sets
+    # them all again, in one typed call).
+    frame = dict(leaves=leaves_g, tile_keys=tile_keys_g, zbuf=zbuf_g, ws=u32(ws), hs=u32(hs), near=np.float32(near))
+    zero = u32(0)   # a scalar's place until its value for a launch is set (the types are fixed by the first)
+    split_args = KernelArgs(bound_split, patches=clip_g, pool=pool_g, first=zero, count=zero, top=zero,
+                            appended=appended_g, appended0=zero, capacity=u32(capacity),
+                            leaves=leaves_g, leaf_keys=keys_g, stats=stats_g, ws=u32(ws), hs=u32(hs),
+                            near=np.float32(near))
+    count_args = KernelArgs(bucket_count, leaf_keys=keys_g, n=zero, tile_count=tile_count_g, rank=rank_g)
+    scan_args = KernelArgs(bucket_scan, tile_count=tile_count_g, n_tiles=u32(n_tiles), tile_start=tile_start_g,
+                           tile_end=tile_end_g)
+    scatter_args = KernelArgs(bucket_scatter, leaf_keys=keys_g, n=zero, tile_start=tile_start_g, rank=rank_g,
+                              tile_keys=tile_keys_g)
+    sort_args = KernelArgs(bucket_sort, tile_keys=tile_keys_g, tile_start=tile_start_g, tile_end=tile_end_g,
+                           n_tiles=u32(n_tiles))
+    if owned:
+        tiles_args = KernelArgs(write_tiles, patches=clip_g, tile_start=tile_start_g, tile_end=tile_end_g,
+                                cx=zero, cy=zero, band=u32(band), stats=stats_g, world=world_g, **frame, **frame_args)
+    else:
+        chunk = dict(first=zero, count=zero, slots=None)
+        chunk_args = [KernelArgs(write_leaves, patches=clip_g, stats=stats_g, world=world_g, **frame, **chunk),
+                      KernelArgs(commit, leaves=leaves_g, tile_keys=tile_keys_g, zbuf=zbuf_g, zrec=zrec_g, **chunk)]
         if payload_min is not None:
-            bind(payload_min, leaves_g, tile_keys_g, u32(0), u32(0), None, zbuf_g)
+            chunk_args.insert(1, KernelArgs(payload_min, leaves=leaves_g, tile_keys=tile_keys_g, zbuf=zbuf_g, **chunk))
 
     def write_listed(n):
         """Bucket the n listed leaves by tile, nearest first in each (bound_split.cl: leaf_key,
         bucket_*), on the device, and write them; empties the list."""
         nonlocal slots_cap, slots_g
         gsize = _round_up(n, BUCKET_GROUP)
-        for kernel in (bucket_count, bucket_scatter):
-            rebind(kernel, {1: u32(n)})
-        for kernel, size, local in ((bucket_count, gsize, None), (bucket_scan, scan_group, (scan_group,)),
-                                    (bucket_scatter, gsize, None), (bucket_sort, _round_up(n_tiles, SORT_GROUP), (SORT_GROUP,))):
-            stats.events.append(("leaf_sort", cl.enqueue_nd_range_kernel(queue, kernel, (size,), local)))
+        for a in (count_args, scatter_args):
+            a.set(n=u32(n))
+        for a, size, local in ((count_args, gsize, None), (scan_args, scan_group, (scan_group,)),
+                               (scatter_args, gsize, None), (sort_args, _round_up(n_tiles, SORT_GROUP), (SORT_GROUP,))):
+            stats.events.append(("leaf_sort", cl.enqueue_nd_range_kernel(queue, a.kernel, (size,), local)))
         cl.enqueue_fill_buffer(queue, appended_g, np.uint32(0), 4, 4)
         stats.leaf_sorts += 1
         if owned:
@@ -273,7 +265,7 @@ def subdivide(renderer, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf
             bands = -(-tiles_x // band)
             for cy in range(min(2, tiles_y)):
                 for cx in range(min(2, bands)):
-                    rebind(write_tiles, {5: u32(cx), 6: u32(cy)})
+                    tiles_args.set(cx=u32(cx), cy=u32(cy))
                     count = (bands - cx + 1) // 2 * ((tiles_y - cy + 1) // 2)
                     stats.events.append(("write_tiles", cl.enqueue_nd_range_kernel(
                         queue, write_tiles, (_round_up(count, TILE_GROUP),), (TILE_GROUP,))))
@@ -284,13 +276,10 @@ def subdivide(renderer, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf
             if k > slots_cap:
                 slots_cap = min(step, max(k, 2 * slots_cap, 1))
                 slots_g = renderer.buffer("slots", slots_cap * slot_bytes)
-                for kernel, arg in ((write_leaves, 5), (commit, 4)) + (((payload_min, 4),) if payload_min else ()):
-                    args[kernel][arg] = slots_g
             gsize = _round_up(k, wg)
-            for kernel, arg in ((write_leaves, 3), (payload_min, 2), (commit, 2)):
-                if kernel is not None:
-                    rebind(kernel, {arg: u32(first), arg + 1: u32(k)})
-                    stats.events.append((kernel.function_name, cl.enqueue_nd_range_kernel(queue, kernel, (gsize,), (wg,))))
+            for a in chunk_args:   # write_leaves, payload_min (two-pass z-buffer), commit
+                a.set(first=u32(first), count=u32(k), slots=slots_g)
+                stats.events.append((a.kernel.function_name, cl.enqueue_nd_range_kernel(queue, a.kernel, (gsize,), (wg,))))
 
     def compact(current):
         """Move every segment, and the one being processed, down over the holes below them;
@@ -302,7 +291,6 @@ def subdivide(renderer, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf
         segments[:] = moved[:-1]
         return moved[-1][0]
 
-    set_leaf_args()
     next_report = time.monotonic()
     # (offset, count, level); the last one ends at the pool top. A chunk's children go on top of it
     # and the chunk's place stays a hole below them until the pool would overflow; then every
@@ -321,13 +309,13 @@ def subdivide(renderer, programs, clip_g, world_g, n_patches, ws, hs, near, zbuf
             write_listed(listed)
             listed = 0
         gsize = _round_up(k, wg)
-        rebind(bound_split, {2: u32(first), 3: u32(k), 4: u32(top), 6: u32(appended)})
+        split_args.set(first=u32(first), count=u32(k), top=u32(top), appended0=u32(appended))
         stats.events.append(("bound_split", cl.enqueue_nd_range_kernel(queue, bound_split, (gsize,), (wg,))))
         if not stats.chunks:
-            stats.events.append(("clear", clear()))
+            stats.events.append(("clear", clear.enqueue()))
         read = cl.enqueue_copy(queue, counters, appended_g, is_blocking=False)  # the one read per chunk
         if not stats.chunks:
-            start()
+            release(hold)
         read.wait()
         children = (int(counters[0]) - appended) % 2**32
         second = (int(counters[2]) - halves) % 2**32
