@@ -49,13 +49,11 @@ __kernel void shade(
     float Z = as_float((uint)(key >> 32));
     lanes3 P = ray_point(&sh, (float)x + 0.5f, (float)y + 0.5f, Z);
     if (!(dot(n, n) > 0.0f)) {
-        __global const world_patch* p = patches + r.patch;
-        float3 c[16];
-        for (int k = 0; k < 16; ++k) c[k] = (float3)(p->x[k], p->y[k], p->z[k]);
-        patch_jet j = evaluate_jet(c, u, v);
-        n = surface_normal(j, u, v, c);
+        float3 c[16], p;
+        world_points(patches + r.patch, c);
+        n = patch_normal(c, u, v, &p);
 #if !REFINE
-        P = splat3(j.p);
+        P = splat3(p);
 #endif
     }
     const material m = materials[patch_material[r.patch]];

@@ -180,6 +180,23 @@ inline lanes3 normalize3(lanes3 a)
     return a;
 }
 
+/* The world patch's control points, eye at the origin, as float3. */
+inline void world_points(__global const world_patch* p, float3 c[16])
+{
+    for (int k = 0; k < 16; ++k) c[k] = (float3)(p->x[k], p->y[k], p->z[k]);
+}
+
+/* The patch's unit normal at (u, v), its limit where dP/du x dP/dv vanishes (a collapsed edge:
+   bezier.h: surface_normal), and the point there: the one normal fallback of both shading paths
+   (write_leaves.cl's write_tiles where the leaf's normal vanished or without refinement, shade.cl
+   where the record holds none). */
+inline float3 patch_normal(const float3 c[16], float u, float v, float3* point)
+{
+    patch_jet j = evaluate_jet(c, u, v);
+    *point = j.p;
+    return surface_normal(j, u, v, c);
+}
+
 /* The point at depth z on the ray through pixel position (px, py) (x + 0.5, y + 0.5), in world
    axes with the eye at the origin: the hit lies on that ray to the Newton tolerance. */
 inline lanes3 ray_point(const shading* sh, lanes px, lanes py, lanes z)

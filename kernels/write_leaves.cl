@@ -149,12 +149,6 @@ inline void prefetch_outputs(const frame_outputs* o, __global ulong* zbuf, sampl
     }
 #endif
 }
-
-/* The world patch's control points, eye at the origin, as float3. */
-inline void world_points(__global const world_patch* p, float3 c[16])
-{
-    for (int k = 0; k < 16; ++k) c[k] = (float3)(p->x[k], p->y[k], p->z[k]);
-}
 #endif
 
 /* Write a leaf's samples into the z-buffer, and those not already behind a nearer key into its
@@ -327,7 +321,7 @@ inline void write_leaf(__global const clip_patch* patch, sample_box box, work_it
                 if (H[l] && !(NX[l] != 0.0f || NY[l] != 0.0f || NZ[l] != 0.0f)) {
                     hit_record h = hit_at(it, rect, S[l], T[l], 0.0f, 0.0f, 0.0f);
                     float u = clamp(h.u, 0.0f, 1.0f), v = clamp(h.v, 0.0f, 1.0f);
-                    float3 nl = surface_normal(evaluate_jet(c, u, v), u, v, c);
+                    float3 p, nl = patch_normal(c, u, v, &p);
                     NX[l] = nl.x; NY[l] = nl.y; NZ[l] = nl.z;
                 }
         }
@@ -372,9 +366,9 @@ inline void write_leaf(__global const clip_patch* patch, sample_box box, work_it
         float u = clamp(h.u, 0.0f, 1.0f), v = clamp(h.v, 0.0f, 1.0f);
         float3 c[16];
         world_points(world, c);
-        patch_jet j = evaluate_jet(c, u, v);
-        nrm = surface_normal(j, u, v, c);
-        lanes3 col = shade_points(&out->sh, &m, splat3(j.p), splat3(nrm));
+        float3 p;
+        nrm = patch_normal(c, u, v, &p);
+        lanes3 col = shade_points(&out->sh, &m, splat3(p), splat3(nrm));
         rgb = (float3)(col.x.s0, col.y.s0, col.z.s0);
     }
 #endif
