@@ -57,7 +57,7 @@ __kernel void shade(
 #endif
     }
     const material m = materials[patch_material[r.patch]];
-    lanes3 col = shade_points(&sh, &m, P, splat3(n));
+    lanes3 col = shade_hit(&sh, &m, (shading_hit){P, splat3(n), r.u, r.v});
     write_pixel(&o, s, (float3)(col.x, col.y, col.z), Z, n, r.patch, u, v);
 }
 

@@ -279,4 +279,20 @@ inline lanes3 shade_points(const shading* sh, const material* m, lanes3 P, lanes
     return col;
 }
 
+/* A hit, as a leaf write makes it and a hit record keeps it: the seam between the leaf writes and
+   shading. write_tiles (write_leaves.cl) shades its hits as it writes them, 8 in lanes; shade.cl
+   the winning record's, one a pixel. Textures read (u, v) here (and the sample's footprint in
+   (u, v), which Newton's Jacobian gives, is to come with them). */
+typedef struct {
+    lanes3 P;      /* the surface point, eye at the origin, world axes */
+    lanes3 n;      /* its unit normal, unflipped (patch_normal's limit at a collapsed edge) */
+    lanes u, v;    /* the hit's (u, v) on its piece */
+} shading_hit;
+
+/* The colour of a hit of material m: the one place either path shades. */
+inline lanes3 shade_hit(const shading* sh, const material* m, shading_hit h)
+{
+    return shade_points(sh, m, h.P, h.n);
+}
+
 #endif
