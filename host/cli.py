@@ -156,7 +156,7 @@ def main(argv=None):
         return 1
     except KeyboardInterrupt as e:
         term = isinstance(e, Terminated)
-        output = getattr(e, "written", None) or _state.get("written")
+        output = _state.get("written") or getattr(e, "written", None)
         target = getattr(args, "output", None)
         done = (f"; {output} was written" if output else
                 f"; {target} was not written (a file there before is unchanged)" if target else "")

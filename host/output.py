@@ -13,6 +13,7 @@ libjpeg, which ends the process on a failed write, never writes to the disk), ch
 it, copied to a temporary file beside the target (NAME.PID-N.partial), flushed to the disk and
 renamed over the target: the target holds either its old contents or the whole new image.
 """
+import errno
 import itertools
 import json
 import os
@@ -60,8 +61,9 @@ def check_output_path(path):
 
 
 def check_folder(path):
-    """ValueError naming the path unless its folder exists and this process may write in it."""
-    folder = os.path.dirname(os.path.abspath(path))
+    """ValueError naming the path unless its folder (the folder of the file a symbolic link names)
+    exists and this process may write in it."""
+    folder = os.path.dirname(os.path.realpath(path))
     if not os.path.isdir(folder):
         raise ValueError(f"{path}: folder {folder} does not exist")
     if not os.access(folder, os.W_OK | os.X_OK):
@@ -139,7 +141,8 @@ def write_atomic(path, data=None, encode=None):
     which writes the file at the path it is given (into memory where the OS allows: a memfd). It
     goes to PATH.PID-N.partial in the same folder, is flushed to the disk, given the old file's
     permissions and renamed over `path`. Raises WriteError with the reason; the temporary file is
-    removed on every error and interrupt (a SIGKILL can leave it, under that name)."""
+    removed on every error and interrupt (a SIGKILL can leave it, under that name). A
+    KeyboardInterrupt once the new file is in place has `written` = path."""
     path = os.fspath(path)
     target = os.path.realpath(path)           # through a symbolic link, to the file it names
     tmp = None
@@ -166,24 +169,28 @@ def write_atomic(path, data=None, encode=None):
             pass
         _replace(tmp, target)
         tmp = None
+        try:
+            dirfd = os.open(os.path.dirname(target), os.O_RDONLY)
+            try:
+                os.fsync(dirfd)               # the rename itself, on the disk
+            finally:
+                os.close(dirfd)
+        except OSError:
+            pass                              # a file system that cannot sync a folder
     except WriteError:
         raise
     except OSError as e:
         raise WriteError(f"{path}: cannot write: {e.strerror or e}") from None
+    except KeyboardInterrupt as e:
+        if tmp is None or getattr(e, "written", None):   # after the rename: the new file is in place
+            e.written = path
+        raise
     finally:
         if tmp is not None:
             try:
                 os.unlink(tmp)
             except OSError:
                 pass
-    try:
-        dirfd = os.open(os.path.dirname(target), os.O_RDONLY)
-        try:
-            os.fsync(dirfd)                   # the rename itself, on the disk
-        finally:
-            os.close(dirfd)
-    except OSError:
-        pass                                  # a file system that cannot sync a folder
 
 
 def _memfd():
@@ -213,13 +220,23 @@ def _write_all(fd, data):
 
 def _copy(src, dst):
     size = os.fstat(src).st_size
-    os.lseek(src, 0, os.SEEK_SET)
     offset = 0
     while offset < size:
-        sent = os.sendfile(dst, src, offset, min(size - offset, 2**30))
+        try:
+            sent = os.sendfile(dst, src, offset, min(size - offset, 2**30))
+        except OSError as e:
+            if e.errno not in (errno.EINVAL, errno.ENOSYS, errno.EOPNOTSUPP):
+                raise
+            break                             # a file system sendfile cannot write to: plain writes
         if sent == 0:
             raise OSError(0, "the copy stopped short")
         offset += sent
+    while offset < size:
+        chunk = os.pread(src, min(size - offset, 2**24), offset)
+        if not chunk:
+            raise OSError(0, "the copy stopped short")
+        _write_all(dst, chunk)
+        offset += len(chunk)
 
 
 def _replace(tmp, target):

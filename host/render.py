@@ -258,7 +258,7 @@ class Renderer:
                               f"unit of depth, where float32 holds {PIECE_RATIO:g}; use a fov_y of at least about "
                               f"{scene.camera.fov_y * pieces.worst_ratio / PIECE_RATIO:.2g}")
         host_ms = 1e3 * (time.perf_counter() - t0)
-        t_build = time.perf_counter()
+        t_build, built = time.perf_counter(), len(devmod._built)
         ctx, queue = self.context, self.queue
         defines = devmod.kernel_defines(scene, options, atomic64, cpu=cpu,
                                         relaxed=devmod.has_relaxed_loads(dev), clwb=devmod.adds_clwb(dev))
@@ -270,7 +270,8 @@ class Renderer:
         if options.work_group_size > limit:
             raise RenderError(f"work_group_size {options.work_group_size}: the subdivision kernel allows at most "
                               f"{limit} on {devmod.describe(dev)}")
-        build_ms = 1e3 * (time.perf_counter() - t_build)
+        # the programs' builds, 0 where every program was built before in this process
+        build_ms = 1e3 * (time.perf_counter() - t_build) if len(devmod._built) > built else 0.0
 
         t0 = time.perf_counter()
         # The queue is held until the first launch is enqueued (subdivide calls start): on 2 cores this
@@ -310,6 +311,7 @@ class Renderer:
         except BaseException:
             devmod.release(hold)
             queue.finish()   # the clear writes into the result arrays (zero-copy): not freed under it
+            self.release(KEEP_BUFFER_BYTES)   # a failed huge frame keeps no huge buffers
             raise
         if not owned:
             events.append(("shade", shade(queue, programs["shade"], zbuf_g, zrec_g, world_g, scene, width, height,

@@ -517,6 +517,8 @@ class _SceneReader:
             to_light = tuple(float(c) for c in direction)
         elif kind == "point":
             position = _vec3(f["position"], _key(where, "position"))
+            for k, x in enumerate(position):   # the device takes it (less the eye) in float32
+                _float32(x, _index(_key(where, "position"), k))
         return Light(kind=kind, color=color, intensity=intensity, to_light=to_light, position=position)
 
     def materials(self, value: Any) -> dict[str, Material]:

@@ -405,3 +405,26 @@ def test_stats_say_the_first_render_compiles_kernels_inside_host_time():
         assert "not in it" in text and "inside host+other" in text
     else:
         assert text.endswith("(programs built before)")
+
+
+def test_a_file_system_sendfile_cannot_write_to_gets_plain_writes(tmp_path, monkeypatch):
+    """os.sendfile answering EINVAL (a file system without splice) falls back to plain writes: the
+    same file."""
+    r = _small_result()
+    patchcl.write_image(tmp_path / "a.exr", r)
+
+    def no_sendfile(*a):
+        raise OSError(errno.EINVAL, os.strerror(errno.EINVAL))
+    monkeypatch.setattr(output.os, "sendfile", no_sendfile)
+    patchcl.write_image(tmp_path / "b.exr", r)
+    a, b = (oiio.ImageBuf(str(tmp_path / n)).get_pixels(oiio.FLOAT) for n in ("a.exr", "b.exr"))
+    np.testing.assert_array_equal(a, b)
+    assert leftovers(tmp_path) == []
+
+
+def test_a_point_light_beyond_float32_names_its_key(tmp_path):
+    path, d = _scene_file(tmp_path, "light_far")
+    d["lights"].append({"type": "point", "position": [1e39, 0, 0], "intensity": 1})
+    path.write_text(json.dumps(d))
+    p = run("patchcl", "render", path, "--width", "16", "--height", "16", "-o", tmp_path / "x.png")
+    assert p.returncode == 2 and f"{path}: lights[2].position[0]: 1e+39 is beyond float32 range" in p.stderr, p.stderr
