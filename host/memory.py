@@ -14,7 +14,6 @@ import time
 
 from .records import HIT_RECORD
 
-PAGE = 4096
 MIB = 2**20
 OUTPUT_BYTES = 20            # per pixel: colour (3 floats), alpha, depth
 AOV_BYTES = 12               # per pixel and AOV plane (3 floats)
@@ -149,13 +148,13 @@ def available():
 
 
 RECHECK_SECONDS = 1.0
-_passed = [0, -RECHECK_SECONDS]   # the largest need that passed, and when
+_passed = [0, -RECHECK_SECONDS]   # the last need that passed, and when
 
 
 def check(needed, what):
     """Raise MemoryLimitError when `needed` bytes exceed what the process can have; `what` names
-    the work (e.g. 'a 20000x20000 render to w.png'). A need no larger than one that passed in the
-    last RECHECK_SECONDS is not checked again (a batch of frames reads /proc once a second, not
+    the work (e.g. 'a 20000x20000 render to w.png'). A need no larger than the last one that passed,
+    within RECHECK_SECONDS, is not checked again (a batch of frames reads /proc once a second, not
     every frame)."""
     now = time.monotonic()
     if needed <= _passed[0] and now - _passed[1] < RECHECK_SECONDS:

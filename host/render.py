@@ -9,7 +9,7 @@ stages, each launched by a host module (docs/architecture.md maps them to the th
                write_tiles shades each sample it wins), or the deferred shading of each pixel's
                winning record (GPUs)
 """
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 import math
 import sys
 import threading

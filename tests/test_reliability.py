@@ -25,7 +25,7 @@ import pytest
 
 import patchcl
 from patchcl import explain, memory, output
-from conftest import ROOT, TEAPOT, flat_patch, make_scene, scene_dict
+from conftest import TEAPOT, flat_patch, make_scene, scene_dict
 
 OLD = b"the previous good file\n"
 
