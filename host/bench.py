@@ -31,7 +31,7 @@ import time
 from pathlib import Path
 
 from . import memory
-from .options import RenderOptions, add_flags, from_args
+from .options import RenderOptions, add_flags, command_fields, from_args
 from .output import check_folder, write_atomic
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -39,8 +39,6 @@ ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_SCENE = Path(str(importlib.resources.files("patchcl.scenes") / "teapot.json"))
 TRANSFER_STAGES = ("upload", "readback")
 PEER_SCRIPT = Path("gl_tess") / "gl_tess_render.py"
-# Render flags that bench sets itself (sizes, device) or that make no sense here.
-_NOT_BENCH_FLAGS = ("width", "height", "device", "progress")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -110,7 +108,7 @@ def add_arguments(parser):
                         help="the peers folder (default: PATCHCL_PEER_DIR, else ../shared/peers next to "
                              "the project)")
     parser.add_argument("-q", "--quiet", action="store_true", help="no progress lines on stderr")
-    add_flags(parser, exclude=_NOT_BENCH_FLAGS, prefix="render option: ")
+    add_flags(parser, "bench", prefix="render option: ")
     return parser
 
 
@@ -120,7 +118,7 @@ def run(args):
     if args.runs < 1 or args.warmup < 0 or args.reference_size < 0:
         raise ValueError("bench: --runs must be >= 1, --warmup >= 0 and --reference-size >= 0")
     scene = patchcl.load_scene(args.scene)
-    base = from_args(args, exclude=_NOT_BENCH_FLAGS)
+    base = from_args(args, "bench")
     if args.json_out:
         check_folder(args.json_out)   # before the benchmark, not after it
     report = bench(scene, args, base)
@@ -511,11 +509,12 @@ def bench(scene, args, base):
     argv0 = sys.argv[0]
     if Path(argv0).name in ("patchcl", "__main__.py"):
         argv0 = "patchcl"
+    bench_options = {f.name for f in command_fields("bench")}
     report = {"command": shlex.join([argv0, *sys.argv[1:]]),
               "scene": str(args.scene), "patches": int(len(scene.patches)),
               "sizes": [f"{w}x{h}" for w, h in args.sizes], "runs": args.runs, "warmup": args.warmup,
               "options": {k: (list(v) if isinstance(v, tuple) else v)
-                          for k, v in dataclasses.asdict(base).items() if k not in _NOT_BENCH_FLAGS},
+                          for k, v in dataclasses.asdict(base).items() if k in bench_options},
               "devices": []}
     results = {}
     for spec in _device_specs(args.device):

@@ -35,7 +35,7 @@ def build_parser():
                         "and print the measured error of the render against it (patchcl.metrics)")
     r.add_argument("--verify-max-seconds", type=float, default=300.0, metavar="SECONDS",
                    help="refuse --verify when the truth is estimated to take longer than this (default: 300)")
-    add_flags(r)
+    add_flags(r, "render")
     sub.add_parser("devices", help="list OpenCL platforms and devices",
                    description="List OpenCL platforms and devices with the P:D indices that --device "
                                "and PYOPENCL_CTX take.")
@@ -46,7 +46,7 @@ def build_parser():
     e = sub.add_parser("explain", help="show the kernel features, defines and build options of a render",
                        description=explain.__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     explain.add_arguments(e)
-    add_flags(e)
+    add_flags(e, "explain")
     return parser
 
 
@@ -73,7 +73,7 @@ def _render(args):
     kind = check_output_path(args.output)
     if not args.verify_max_seconds > 0:
         raise ValueError(f"--verify-max-seconds: expected a number of seconds > 0, got {args.verify_max_seconds:g}")
-    options = from_args(args)
+    options = from_args(args, "render")
     if options.aovs and kind != "float":
         print(f"patchcl: warning: --aov {','.join(options.aovs)} is written only to .exr files; "
               f"{args.output} gets colour only", file=sys.stderr)

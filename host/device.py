@@ -17,7 +17,6 @@ import pyopencl as cl
 from .bezier import (EDGE_TOL, FOLD_FLAT, FOLD_STARTS, PINCH, REFINE_ITERATIONS, REFINE_TOL, SORT_TILE,
                      STALL_LEVEL)
 from .options import SUBDIVISION_FORMS
-from .records import expected_layout
 
 POCL_PLATFORM = "Portable Computing Language"
 
@@ -40,10 +39,10 @@ FILE_DEFINES = {
     "write_leaves": ("LEAF_SAMPLES", "REFINE", "REFINE_TOL", "REFINE_ITERATIONS", "EDGE_TOL", "FOLD_STARTS_S",
                      "FOLD_STARTS_T", "SUBDIVISION", "OWNED_TILES", "SORT_TILE", "ZBUF_ATOMIC64", "ZBUF_RELAXED_LOAD",
                      "TARGET_CLWB", "N_DISTANT", "N_POINT", "HAS_SPECULAR", "SPECULAR_POWER", "SPECULAR_CUTOFF",
-                     "TWO_SIDED", "AOV_NORMAL", "AOV_UV"),
+                     "TWO_SIDED", "AOV_NORMAL", "AOV_UV", "HIT_FOOTPRINT"),
     "commit": ("LEAF_SAMPLES", "ZBUF_ATOMIC64", "TARGET_CLWB"),
     "frame": ("SORT_TILE", "AOV_NORMAL", "AOV_UV", "TARGET_CLWB"),
-    "shade": ("REFINE", "TARGET_CLWB", "SORT_TILE", "ZBUF_ATOMIC64", "N_DISTANT", "N_POINT", "HAS_SPECULAR", "SPECULAR_POWER", "SPECULAR_CUTOFF", "TWO_SIDED", "AOV_NORMAL", "AOV_UV"),
+    "shade": ("REFINE", "TARGET_CLWB", "SORT_TILE", "ZBUF_ATOMIC64", "N_DISTANT", "N_POINT", "HAS_SPECULAR", "SPECULAR_POWER", "SPECULAR_CUTOFF", "TWO_SIDED", "AOV_NORMAL", "AOV_UV", "HIT_FOOTPRINT"),
 }
 PROGRAM_DEFINES = {p: tuple(dict.fromkeys(k for f in files for k in FILE_DEFINES[f]))
                    for p, files in PROGRAM_FILES.items()}
@@ -161,10 +160,8 @@ def adds_clwb(dev):
 def shared_context(dev):
     """The context of a device, made once per process and shared by every Renderer on it (contexts
     and built programs may be used from any thread; queues, kernels and buffers are a Renderer's
-    own), its record layouts checked."""
-    ctx = cl.Context([dev])
-    check_layout(ctx, cl.CommandQueue(ctx))
-    return ctx
+    own)."""
+    return cl.Context([dev])
 
 
 def _format(value):
@@ -294,18 +291,6 @@ class KernelArgs:
 _arg_names = {}   # cl.Kernel -> {parameter name: index}
 
 
-def check_layout(ctx, queue):
-    """Refuse to run if the compiled structs of records.h differ from host/records.py."""
-    want = expected_layout()
-    out = cl.Buffer(ctx, cl.mem_flags.WRITE_ONLY, 4 * len(want))
-    build_program(ctx, "layout", {}).layout_check(queue, (1,), None, out)
-    got = np.empty(len(want), dtype=np.uint32)
-    cl.enqueue_copy(queue, got, out)
-    if got.tolist() != want:
-        raise DeviceError(f"record layouts differ between kernels/records.h {got.tolist()} and "
-                          f"host/records.py {want} on {describe(ctx.devices[0])}")
-
-
 def kernel_defines(scene, options, atomic64, cpu=False, relaxed=False, clwb=False):
     """The one dict of -D defines that specialises the kernels to a scene and its options.
     With options.specialise off every feature is compiled in: light counts become kernel arguments
@@ -347,6 +332,7 @@ def kernel_defines(scene, options, atomic64, cpu=False, relaxed=False, clwb=Fals
         "TWO_SIDED": bool(options.two_sided),
         "AOV_NORMAL": every or "normal" in options.aovs,
         "AOV_UV": every or "uv" in options.aovs,
+        "HIT_FOOTPRINT": False,   # no shading reads a hit's (u, v) footprint yet (shading.h)
     }
 
 

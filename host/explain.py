@@ -39,7 +39,7 @@ def add_arguments(parser):
 
 def run(args):
     import patchcl
-    options = from_args(args)
+    options = from_args(args, "explain")
     scene = patchcl.load_scene(args.scene)
     info = explain(scene, options, source=args.source, cpp=args.cpp)
     print(json.dumps(info, indent=1) if args.json else text(info))

@@ -18,11 +18,13 @@ def _opt(default, doc, **extra):
 
 @dataclass
 class RenderOptions:
-    width: int | None = _opt(None, "image width in pixels (default: the scene's image.width)", type=int)
-    height: int | None = _opt(None, "image height in pixels (default: the scene's image.height)", type=int)
+    # bench=False: a flag `patchcl bench` sets itself (sizes, devices) or has no use for
+    width: int | None = _opt(None, "image width in pixels (default: the scene's image.width)", type=int, bench=False)
+    height: int | None = _opt(None, "image height in pixels (default: the scene's image.height)", type=int,
+                              bench=False)
     device: str | None = _opt(None, "OpenCL device: 'P' or 'P:D' indices as in PYOPENCL_CTX (see "
                                     "'patchcl devices'), or a piece of the platform or device name; "
-                                    "default: PYOPENCL_CTX if set, else PoCL's CPU device", type=str)
+                                    "default: PYOPENCL_CTX if set, else PoCL's CPU device", type=str, bench=False)
     aovs: tuple = _opt((), "extra outputs, comma-separated: normal (N.x N.y N.z), uv (patch u v)")
     leaf_size: float = _opt(16.0, "leaf test: subdivide until a subpatch's screen bound is at most this many "
                                  "samples wide (1 = Catmull's test: a bound holding one sample is a leaf "
@@ -52,7 +54,7 @@ class RenderOptions:
                                    "elsewhere); every choice gives the same frame",
                             type=str, choices=LEAF_WRITES)
     two_sided: bool = _opt(True, "shade both sides of a surface (turn the normal to the viewer)")
-    progress: bool = _opt(False, "print progress of the subdivision to stderr")
+    progress: bool = _opt(False, "print progress of the subdivision to stderr", bench=False)
     specialise: bool = _opt(True, "build the kernels with only the features the scene and options use; "
                                   "off: every feature compiled in (for benchmarks)")
 
@@ -97,13 +99,16 @@ class RenderOptions:
         return out
 
 
-def add_flags(parser, exclude=(), prefix=""):
-    """Add a flag for every RenderOptions field not in `exclude`, with its doc and default; `prefix`
-    starts each help text (bench: 'render option: ')."""
+def command_fields(command):
+    """The RenderOptions fields that `command` ('render', 'explain' or 'bench') takes as flags."""
+    return [f for f in fields(RenderOptions) if f.metadata.get(command, True)]
+
+
+def add_flags(parser, command, prefix=""):
+    """Add a flag for every RenderOptions field of `command` (command_fields), with its doc and
+    default; `prefix` starts each help text (bench: 'render option: ')."""
     defaults = RenderOptions()
-    for f in fields(RenderOptions):
-        if f.name in exclude:
-            continue
+    for f in command_fields(command):
         flag = "--" + f.name.replace("_", "-")
         doc = prefix + f.metadata["doc"]
         default = getattr(defaults, f.name)
@@ -119,7 +124,7 @@ def add_flags(parser, exclude=(), prefix=""):
                                 metavar=None if choices else f.name.split("_")[-1].upper(), help=doc + shown)
 
 
-def from_args(args, exclude=()):
-    """The validated RenderOptions of parsed flags (add_flags), defaults for the fields in `exclude`."""
-    return RenderOptions(**{f.name: getattr(args, f.name) for f in fields(RenderOptions)
-                            if f.name not in exclude}).validated()
+def from_args(args, command):
+    """The validated RenderOptions of parsed flags (add_flags), defaults for the fields `command`
+    does not take."""
+    return RenderOptions(**{f.name: getattr(args, f.name) for f in command_fields(command)}).validated()

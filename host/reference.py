@@ -325,6 +325,21 @@ def evaluate_jet(ctrl, u, v):
                 puv=9 * np.einsum("ni,nj,nijc->nc", Du, Dv, np.diff(d_u, axis=2)))
 
 
+def uv_footprint(ctrl, u, v):
+    """A sample's footprint in (u, v) (kernels/shading.h: hit_footprint): (N, 4) of (du/dx, dv/dx,
+    du/dy, dv/dy), the inverse Jacobian of the projection x = X / W, y = Y / W of raster-homogeneous
+    nets ctrl (N, 4, 4, 3) at (u, v) (N,)."""
+    Bu, Bv, Du, Dv = bernstein(u), bernstein(v), bernstein_d(u), bernstein_d(v)
+    p = np.einsum("ni,nj,nijc->nc", Bu, Bv, ctrl)
+    pu = np.einsum("ni,nj,nijc->nc", Du, Bv, ctrl)
+    pv = np.einsum("ni,nj,nijc->nc", Bu, Dv, ctrl)
+    w = p[:, 2:]
+    xy = p[:, :2] / w
+    ju, jv = (pu[:, :2] - xy * pu[:, 2:]) / w, (pv[:, :2] - xy * pv[:, 2:]) / w   # d(x, y)/du, d(x, y)/dv
+    inv = np.linalg.inv(np.stack([ju, jv], -1))   # rows (du, dv), columns (x, y)
+    return np.stack([inv[:, 0, 0], inv[:, 1, 0], inv[:, 0, 1], inv[:, 1, 1]], -1)
+
+
 def surface_normal(ctrl, u, v):
     """normalize(dP/du x dP/dv) with the collapsed-edge limit of bezier.h: surface_normal."""
     j = evaluate_jet(ctrl, u, v)

@@ -1,13 +1,18 @@
 """patchcl.render: one frame, from a scene to numpy arrays and statistics.
 
 Renderer owns a device's queue, kernels and buffers; render() is the one-call form on it. The
-stages, each launched by a host module (docs/architecture.md maps them to the thesis):
-  patches.py   world patches -> raster-homogeneous (X, Y, W) and eye-relative world, float64 -> float32
-  subdivide.py kernels/bound_split.cl, leaf_sort.cl, write_leaves.cl (one program) and commit.cl:
-               Catmull subdivision, the leaf sort and the leaf writes into the 64-bit z-buffer
-  shade.py     kernels/frame.cl and shade.cl (one program), shading.h: the frame's clear (CPUs, where
-               write_tiles shades each sample it wins), or the deferred shading of each pixel's
-               winning record (GPUs)
+stages, each launched by the host module named after its kernel file (docs/architecture.md maps
+them to the thesis):
+  patches.py      world patches -> raster-homogeneous (X, Y, W) and eye-relative world pieces,
+                  float64 -> float32
+  frame.py        kernels/frame.cl: the frame's buffers and its clear (CPUs), the outputs read back
+  subdivide.py    the worklist driver of the subdivide program's stages:
+    bound_split.py  kernels/bound_split.cl: Catmull subdivision, chunk by chunk (the pool)
+    leaf_sort.py    kernels/leaf_sort.cl: the leaf list by screen tile, nearest first
+    write_leaves.py kernels/write_leaves.cl: the leaf writes into the 64-bit z-buffer (write_tiles,
+                    shading as it writes; or write_leaves, then commit.py: kernels/commit.cl)
+  shade.py        kernels/shade.cl, shading.h: the deferred shading of each pixel's winning record
+                  (GPUs), and the shading arguments both paths read
 """
 from dataclasses import dataclass
 import math
@@ -21,13 +26,16 @@ import pyopencl as cl
 
 from . import device as devmod
 from . import memory
+from .bound_split import worklist_bytes
 from .camera import make_view
 from .options import AOV_NAMES, RenderOptions
 from .patches import PIECE_RATIO, RangeError, make_pieces, to_clip, to_world
+from .frame import Frame, FrameClear, host_unified, output_planes, read_outputs
+from .layout import check_layout
 from .records import HIT_RECORD
 from .scene import FLOAT32_MAX
-from .shade import FrameClear, host_unified, output_planes, read_outputs, shade, shading_args
-from .subdivide import RenderError, collect_counts, subdivide, worklist_bytes
+from .shade import shade, shading_args
+from .subdivide import RenderError, Subdivision, collect_counts
 
 MAX_FRAME_BYTES_FRACTION = 0.5  # of the device's global memory, for the frame buffers
 PROFILE_START, PROFILE_END = cl.profiling_info.START, cl.profiling_info.END
@@ -206,6 +214,7 @@ class Renderer:
         self.options = (options or RenderOptions()).validated()
         self.device = devmod.select_device(device if device is not None else self.options.device)
         self.context = devmod.shared_context(self.device)
+        check_layout(self.context)
         self.queue = cl.CommandQueue(self.context, properties=cl.command_queue_properties.PROFILING_ENABLE)
         self._kernels = {}   # (program, build options) -> device.Kernels, this Renderer's own
         self._buffers = {}   # role -> cl.Buffer, kept between frames
@@ -262,11 +271,8 @@ class Renderer:
         ctx, queue = self.context, self.queue
         defines = devmod.kernel_defines(scene, options, atomic64, cpu=cpu,
                                         relaxed=devmod.has_relaxed_loads(dev), clwb=devmod.adds_clwb(dev))
-        programs = {name: self.kernels(name, defines) for name in ("subdivide", "commit", "shade")}
-        programs["atomic64"] = atomic64
-        programs["owned_tiles"] = defines["OWNED_TILES"]
-        programs["sort_tile"] = defines["SORT_TILE"]
-        limit = devmod.kernel_work_group_limit(programs["subdivide"].bound_split, dev)
+        kernels = {name: self.kernels(name, defines) for name in ("subdivide", "commit", "shade")}
+        limit = devmod.kernel_work_group_limit(kernels["subdivide"].bound_split, dev)
         if options.work_group_size > limit:
             raise RenderError(f"work_group_size {options.work_group_size}: the subdivision kernel allows at most "
                               f"{limit} on {devmod.describe(dev)}")
@@ -274,9 +280,9 @@ class Renderer:
         build_ms = 1e3 * (time.perf_counter() - t_build) if len(devmod._built) > built else 0.0
 
         t0 = time.perf_counter()
-        # The queue is held until the first launch is enqueued (subdivide calls start): on 2 cores this
-        # thread gets no core while PoCL's two threads run a kernel, so the clear, enqueued early, had
-        # kept it from enqueueing the rest until the clear was done.
+        # The queue is held until the first launch is enqueued (Subdivision.run releases it): on 2
+        # cores this thread gets no core while PoCL's two threads run a kernel, so the clear, enqueued
+        # early, had kept it from enqueueing the rest until the clear was done.
         hold = cl.UserEvent(ctx)
 
         try:
@@ -300,22 +306,21 @@ class Renderer:
             zbuf_g = self.buffer("zbuf", memory.zbuffer_bytes(width, height, defines["SORT_TILE"], owned))
             images, outputs_g = output_planes(self, defines, width, height)
             zrec_g = None if owned else self.buffer("zrec", HIT_RECORD.itemsize * tiled)
-            # enqueued by subdivide, behind the first launch
-            clear = FrameClear(queue, programs["shade"], zbuf_g, scene, width, height, outputs_g, owned, tiled)
             world_g = cl.Buffer(ctx, mf.READ_ONLY, max(1, world_np.nbytes))
             if len(world_np):
                 events.append(("upload", cl.enqueue_copy(queue, world_g, world_np, is_blocking=False)))
-            shading = shading_args(ctx, scene, pieces, view)
-            sub = subdivide(self, programs, clip_g, world_g, len(clip_np), width, height, view.near,
-                            zbuf_g, zrec_g, {**shading, **outputs_g}, options, clear, hold)
+            frame = Frame(width=width, height=height, near=view.near, clip=clip_g, world=world_g,
+                          n_pieces=len(clip_np), zbuf=zbuf_g, zrec=zrec_g,
+                          shading=shading_args(ctx, scene, pieces, view), outputs=outputs_g)
+            clear = FrameClear(self, kernels["shade"], frame, scene, owned, tiled)   # enqueued by run()
+            sub = Subdivision(self, kernels, defines, frame, options).run(clear, hold)
         except BaseException:
             devmod.release(hold)
             queue.finish()   # the clear writes into the result arrays (zero-copy): not freed under it
             self.release(KEEP_BUFFER_BYTES)   # a failed huge frame keeps no huge buffers
             raise
         if not owned:
-            events.append(("shade", shade(queue, programs["shade"], zbuf_g, zrec_g, world_g, scene, width, height,
-                                          shading, outputs_g)))
+            events.append(("shade", shade(self, kernels["shade"], frame, scene)))
         images, read_events = read_outputs(queue, images, outputs_g)
         collect_counts(sub)
         total_ms = host_ms + 1e3 * (time.perf_counter() - t0)

@@ -668,7 +668,7 @@ def _read_text(path: str) -> str:
     # Undecodable bytes become U+FFFD, so a binary file fails as "expected a number" with a line.
     # Only regular files: a device or a pipe (/dev/zero) could be read forever.
     if Path(path).exists() and not Path(path).is_file():
-        raise OSError(f"not a regular file")
+        raise OSError("not a regular file")
     return Path(path).read_bytes().decode("utf-8", errors="replace")
 
 

@@ -11,7 +11,7 @@
    Compile-time constants (host/device.py: kernel_defines):
      REFINE        0|1   the leaves were refined (write_leaves.cl): the hit lies on the sample's ray
      N_DISTANT, N_POINT, HAS_SPECULAR, SPECULAR_POWER, SPECULAR_CUTOFF, TWO_SIDED, AOV_NORMAL,
-     AOV_UV        see shading.h
+     AOV_UV, HIT_FOOTPRINT  see shading.h
      SORT_TILE, TARGET_CLWB  see zbuffer.h (ZBUF_INDEX), target.h */
 #include "target.h"
 #include "records.h"
@@ -28,6 +28,7 @@ __kernel void shade(
     __global const ulong* zbuf,              /* in: winning key per sample (zbuffer.h: ZBUF_INDEX) */
     __global const hit_record* zrec,         /* in: winning record per sample, the same way */
     __global const world_patch* patches,     /* in: patches, eye at the origin, world axes */
+    __global const clip_patch* clip,         /* in: patches, raster-homogeneous (the footprint) */
     float4 background,                       /* colour of empty pixels (alpha is written as 0) */
     uint width, uint height,
     SHADING_ARGS,
@@ -57,7 +58,7 @@ __kernel void shade(
 #endif
     }
     const material m = materials[patch_material[r.patch]];
-    lanes3 col = shade_hit(&sh, &m, (shading_hit){P, splat3(n), r.u, r.v});
+    lanes3 col = shade_hit(&sh, &m, (shading_hit){P, splat3(n), r.u, r.v, FOOTPRINT_AT(clip + r.patch, r.u, r.v)});
     write_pixel(&o, s, (float3)(col.x, col.y, col.z), Z, n, r.patch, u, v);
 }
 

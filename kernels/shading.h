@@ -18,7 +18,9 @@
      TWO_SIDED     0|1   turn the normal towards the viewer before lighting
      AOV_NORMAL    0|1   write the unflipped world normal
      AOV_UV        0|1   write the piece index and the hit's (u, v) on it (the host maps them to
-                         the patch and its (u, v) in float64: host/render.py) */
+                         the patch and its (u, v) in float64: host/render.py)
+     HIT_FOOTPRINT 0|1   fill each hit's footprint in (u, v) (hit_footprint); on only where
+                         shading reads it (no shading does yet) */
 #ifndef PATCHCL_SHADING_H
 #define PATCHCL_SHADING_H
 
@@ -279,14 +281,62 @@ inline lanes3 shade_points(const shading* sh, const material* m, lanes3 P, lanes
     return col;
 }
 
+/* The sample's footprint in (u, v) on its piece: the inverse of the Jacobian d(x, y)/d(u, v) of the
+   piece's projection at the hit (the Jacobian Newton solves with), so that (dudx, dvdx) is the step
+   in (u, v) of one sample to the right and (dudy, dvdy) of one sample down; not finite where the
+   surface is seen edge on. Both paths evaluate it here, on the piece's net at the hit's (u, v), so
+   that their frames stay identical (a leaf's own net rounds otherwise). */
+typedef struct { lanes dudx, dvdx, dudy, dvdy; } uv_footprint;
+
+/* A cubic's Bernstein basis B and its derivative D at t, in lanes. */
+inline void cubic_basis(lanes t, lanes B[4], lanes D[4])
+{
+    lanes s = 1.0f - t;
+    B[0] = s * s * s; B[1] = 3.0f * t * s * s; B[2] = 3.0f * t * t * s; B[3] = t * t * t;
+    D[0] = -3.0f * s * s; D[1] = 3.0f * s * (s - 2.0f * t); D[2] = 3.0f * t * (2.0f * s - t); D[3] = 3.0f * t * t;
+}
+
+/* A component's (value, d/du, d/dv) at the point whose bases are (Bu, Du) x (Bv, Dv). */
+inline lanes3 component_partials(__global const float c[16], const lanes Bu[4], const lanes Du[4], const lanes Bv[4],
+                                 const lanes Dv[4])
+{
+    lanes3 r = {(lanes)0.0f, (lanes)0.0f, (lanes)0.0f};
+    for (int i = 0; i < 4; ++i) {
+        lanes a = Bv[0] * c[4 * i] + Bv[1] * c[4 * i + 1] + Bv[2] * c[4 * i + 2] + Bv[3] * c[4 * i + 3];
+        lanes b = Dv[0] * c[4 * i] + Dv[1] * c[4 * i + 1] + Dv[2] * c[4 * i + 2] + Dv[3] * c[4 * i + 3];
+        r.x += Bu[i] * a; r.y += Du[i] * a; r.z += Bu[i] * b;
+    }
+    return r;
+}
+
+inline uv_footprint hit_footprint(__global const clip_patch* p, lanes u, lanes v)
+{
+    lanes Bu[4], Du[4], Bv[4], Dv[4];
+    cubic_basis(u, Bu, Du); cubic_basis(v, Bv, Dv);
+    lanes3 X = component_partials(p->x, Bu, Du, Bv, Dv), Y = component_partials(p->y, Bu, Du, Bv, Dv),
+           W = component_partials(p->w, Bu, Du, Bv, Dv);
+    lanes x = X.x / W.x, y = Y.x / W.x;
+    lanes xu = (X.y - x * W.y) / W.x, xv = (X.z - x * W.z) / W.x, yu = (Y.y - y * W.y) / W.x, yv = (Y.z - y * W.z) / W.x;
+    lanes inv = 1.0f / (xu * yv - xv * yu);
+    uv_footprint f = {yv * inv, -yu * inv, -xv * inv, xu * inv};
+    return f;
+}
+
+/* The footprint where HIT_FOOTPRINT is on (a feature reads it), else 0: left out of the kernels. */
+#if HIT_FOOTPRINT
+#define FOOTPRINT_AT(p, u, v) hit_footprint((p), (u), (v))
+#else
+#define FOOTPRINT_AT(p, u, v) ((uv_footprint){(lanes)0.0f, (lanes)0.0f, (lanes)0.0f, (lanes)0.0f})
+#endif
+
 /* A hit, as a leaf write makes it and a hit record keeps it: the seam between the leaf writes and
    shading. write_tiles (write_leaves.cl) shades its hits as it writes them, 8 in lanes; shade.cl
-   the winning record's, one a pixel. Textures read (u, v) here (and the sample's footprint in
-   (u, v), which Newton's Jacobian gives, is to come with them). */
+   the winning record's, one a pixel. A texture reads (u, v) and the footprint here. */
 typedef struct {
     lanes3 P;      /* the surface point, eye at the origin, world axes */
     lanes3 n;      /* its unit normal, unflipped (patch_normal's limit at a collapsed edge) */
     lanes u, v;    /* the hit's (u, v) on its piece */
+    uv_footprint du;  /* the sample's footprint in (u, v) (FOOTPRINT_AT) */
 } shading_hit;
 
 /* The colour of a hit of material m: the one place either path shades. */

@@ -22,8 +22,8 @@
      SORT_TILE       uint  the side of the screen tiles (leaf_key); at least a leaf box's side,
                            MAX_LEAF_SIZE + 1 samples (host/device.py)
      ZBUF_ATOMIC64, ZBUF_RELAXED_LOAD  see zbuffer.h
-     N_DISTANT, N_POINT, HAS_SPECULAR, SPECULAR_POWER, SPECULAR_CUTOFF, TWO_SIDED, AOV_NORMAL, AOV_UV
-                           see shading.h (write_tiles shades the samples it wins)
+     N_DISTANT, N_POINT, HAS_SPECULAR, SPECULAR_POWER, SPECULAR_CUTOFF, TWO_SIDED, AOV_NORMAL, AOV_UV,
+     HIT_FOOTPRINT         see shading.h (write_tiles shades the samples it wins)
      TARGET_CLWB     0|1   see target.h */
 #include "target.h"
 #include "records.h"
@@ -326,8 +326,9 @@ inline void write_leaf(__global const clip_patch* patch, sample_box box, work_it
                 }
         }
         lanes px = convert_float8(box.i0 + col) + 0.5f, py = convert_float8(box.j0 + row) + 0.5f;
+        lanes hu = rect.u0 + s * rect.su, hv = rect.v0 + t * rect.sv;
         shading_hit sample_hit = {ray_point(&out->sh, px, py, depth), (lanes3){vload8(0, NX), vload8(0, NY), vload8(0, NZ)},
-                                  rect.u0 + s * rect.su, rect.v0 + t * rect.sv};
+                                  hu, hv, FOOTPRINT_AT(patch, hu, hv)};
         lanes3 rgb = shade_hit(&out->sh, &m, sample_hit);
         vstore8(rgb.x, 0, CR); vstore8(rgb.y, 0, CG); vstore8(rgb.z, 0, CB);
         vstore8(convert_uint8((box.j0 + row) * (int)ws + box.i0 + col), 0, PX);
@@ -369,7 +370,8 @@ inline void write_leaf(__global const clip_patch* patch, sample_box box, work_it
         world_points(world, c);
         float3 p;
         nrm = patch_normal(c, u, v, &p);
-        lanes3 col = shade_hit(&out->sh, &m, (shading_hit){splat3(p), splat3(nrm), (lanes)h.u, (lanes)h.v});
+        lanes3 col = shade_hit(&out->sh, &m, (shading_hit){splat3(p), splat3(nrm), (lanes)h.u, (lanes)h.v,
+                                                           FOOTPRINT_AT(patch, (lanes)h.u, (lanes)h.v)});
         rgb = (float3)(col.x.s0, col.y.s0, col.z.s0);
     }
 #endif

@@ -2,7 +2,6 @@
 import os
 import subprocess
 import sys
-from pathlib import Path
 
 import numpy as np
 import OpenImageIO as oiio
@@ -50,15 +49,19 @@ def test_python_dash_m_and_devices_list_pocl():
 
 def test_help_documents_every_option():
     """Every RenderOptions field has its flag, with the start of its doc, in render's, explain's
-    and (but for size, device and progress) bench's --help; the list comes from the dataclass."""
+    and (but for those marked bench=False: size, device, progress) bench's --help; the list comes
+    from the dataclass."""
     import dataclasses
-    from patchcl.bench import _NOT_BENCH_FLAGS
-    for command, skip in (("render", ()), ("explain", ()), ("bench", _NOT_BENCH_FLAGS)):
+    for command in ("render", "explain", "bench"):
         p = run(sys.executable, "-m", "patchcl", command, "--help")
         assert p.returncode == 0
         text = " ".join(p.stdout.split())          # argparse's line wrapping undone
-        for f in dataclasses.fields(patchcl.RenderOptions):
-            if f.name in skip:
+        fields = dataclasses.fields(patchcl.RenderOptions)
+        if command == "bench":
+            assert {f.name for f in fields if f.metadata.get("bench") is False} == {"width", "height", "device",
+                                                                                  "progress"}
+        for f in fields:
+            if f.metadata.get(command) is False:
                 continue
             flag = "--aov" if f.name == "aovs" else "--" + f.name.replace("_", "-")
             assert flag in text, (command, flag)

@@ -204,8 +204,8 @@ _PEAK = textwrap.dedent("""
     import patchcl
     from patchcl import memory, output
     from patchcl.device import SORT_TILE, select_device
-    from patchcl.shade import host_unified
-    from patchcl.subdivide import worklist_bytes
+    from patchcl.frame import host_unified
+    from patchcl.bound_split import worklist_bytes
     size, path, aovs = int(sys.argv[1]), sys.argv[2], tuple(a for a in sys.argv[3].split(",") if a)
     scene = patchcl.load_scene(sys.argv[4])
     patchcl.write_image(path, patchcl.render(scene, patchcl.RenderOptions(width=32, height=32, aovs=aovs)))

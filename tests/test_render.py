@@ -258,14 +258,14 @@ def test_owned_tiles_give_the_identical_image(teapot, monkeypatch):
     of whole rows two apart or four of bands two apart) gives the frame of write_leaves' atomics,
     with bands of 1 and 3 tiles and whole rows, also with tiles as small as a leaf's box allows
     (leaf size 2.5: boxes of 3x3 samples, tiles of 4: 2,500 tiles at 200x200)."""
-    band = patchcl.subdivide.tile_band
+    band = patchcl.write_leaves.tile_band
     kw = dict(width=200, height=200, aovs=("uv", "normal"), leaf_size=2.5)
     for tile in (32, 4):
         tiles_x = -(-200 // tile)
         frames = {}
         monkeypatch.setattr(patchcl.device, "SORT_TILE", tile)
         for owned, b in ((False, None), (True, 1), (True, 3), (True, tiles_x)):
-            monkeypatch.setattr(patchcl.subdivide, "tile_band", lambda *a: b or band(*a))
+            monkeypatch.setattr(patchcl.write_leaves, "tile_band", lambda *a: b or band(*a))
             frames[b] = r = _render(teapot, leaf_writes="owned" if owned else "atomic", **kw)
             assert r.stats.defines["SORT_TILE"] == tile
             assert ("commit" in r.stats.launches) is not owned
@@ -340,7 +340,7 @@ def test_covered_pixels_are_counted_on_the_device(teapot, monkeypatch):
 
 
 def test_compaction_moves_segments_over_the_holes():
-    """subdivide.compaction: the copies close every hole, keep each segment's items in order, and
+    """bound_split.compaction: the copies close every hole, keep each segment's items in order, and
     none overlaps its destination (clEnqueueCopyBuffer's rule), on random layouts."""
     rng = np.random.default_rng(7)
     for _ in range(200):
@@ -352,7 +352,7 @@ def test_compaction_moves_segments_over_the_holes():
             at += n
         pool = np.arange(at + 1)
         want = np.concatenate([pool[o:o + n] for o, n, _ in segments])
-        moved, moves = patchcl.subdivide.compaction(segments)
+        moved, moves = patchcl.bound_split.compaction(segments)
         for src, dst, count in moves:
             assert src >= dst + count or src + count <= dst
             pool[dst:dst + count] = pool[src:src + count].copy()

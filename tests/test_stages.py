@@ -9,6 +9,10 @@ built with a render's own defines and called from a test kernel, one stage at a 
 - classify (the bound, the culls, the leaf test, the split direction) against the float64 box of
   the same subpatch and the reference's classes: the box within float32 rounding, and the same
   class except where the float64 box lies within rounding of a decision.
+- the hit's (u, v) footprint (shading.h: hit_footprint, the inverse Jacobian of the projection)
+  against reference.uv_footprint, and against its meaning: a step of (du/dx, dv/dx) on the float64
+  surface moves the projection one sample right, (du/dy, dv/dy) one sample down; both leaf-writing
+  paths and shade.cl build with it on (HIT_FOOTPRINT).
 (The leaf sort, bucket_*, is tested against numpy in tests/test_render.py.)
 """
 import numpy as np
@@ -62,6 +66,16 @@ __kernel void classify_stage(__global const clip_patch* patches, __global const 
 }
 """
 
+_FOOTPRINT_HARNESS = """
+__kernel void footprint_stage(__global const clip_patch* patches, __global const float* uv, __global float* out)
+{
+    int i = get_global_id(0);
+    uv_footprint f = hit_footprint(patches + i, vload8(2 * i, uv), vload8(2 * i + 1, uv));
+    vstore8(f.dudx, 4 * i, out); vstore8(f.dvdx, 4 * i + 1, out);
+    vstore8(f.dudy, 4 * i + 2, out); vstore8(f.dvdy, 4 * i + 3, out);
+}
+"""
+
 
 def _classes():
     """CLS_* of kernels/records.h: {name: value}."""
@@ -78,9 +92,9 @@ def stage(teapot):
     queue = cl.CommandQueue(ctx)
     defines = devmod.kernel_defines(teapot, patchcl.RenderOptions(), devmod.has_atomic64(dev),
                                     cpu=bool(dev.type & cl.device_type.CPU), clwb=devmod.adds_clwb(dev))
-    prog = cl.Program(ctx, devmod.program_source("subdivide") + _REFINE_HARNESS + _CLASSIFY_HARNESS).build(
-        options=devmod.build_options("subdivide", defines))
-    return ctx, queue, {"refine": prog, "classify": prog}
+    prog = cl.Program(ctx, devmod.program_source("subdivide") + _REFINE_HARNESS + _CLASSIFY_HARNESS
+                      + _FOOTPRINT_HARNESS).build(options=devmod.build_options("subdivide", defines))
+    return ctx, queue, {"refine": prog, "classify": prog, "footprint": prog, "defines": defines}
 
 
 def _leaf_nets(teapot, size, level, rng, count):
@@ -195,3 +209,58 @@ def test_classify_bounds_and_classes_match_float64(teapot, stage):
         ev = np.abs(np.diff(P, axis=1)).sum(-1).sum(1).max()
         if abs(eu - ev) > 1e-3 * max(eu, ev):
             assert cls[k, 1] == (eu >= ev), k
+
+
+def test_footprint_matches_float64_and_its_meaning(teapot, stage):
+    """hit_footprint at random (u, v) of the teapot's patches at 256x256 against the float64 inverse
+    Jacobian (relative 1e-3 of the footprint's size: float32 partials, divided), and the float64
+    projection moved by each footprint column: one sample along x, then along y, to 1e-3 sample
+    (central differences)."""
+    from patchcl.patches import to_clip
+    ctx, queue, prog = stage
+    rng = np.random.default_rng(11)
+    view = make_view(teapot.camera, 256, 256)
+    clip = to_clip(teapot.patches, view)
+    n = len(clip)
+    uv = rng.uniform(0.05, 0.95, (n, 2, 8)).astype(np.float32)
+    mf = cl.mem_flags
+    clip_g = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=clip)
+    uv_g = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=uv)
+    out = np.empty((n, 4, 8), np.float32)
+    out_g = cl.Buffer(ctx, mf.WRITE_ONLY, out.nbytes)
+    prog["footprint"].footprint_stage(queue, (n,), None, clip_g, uv_g, out_g)
+    cl.enqueue_copy(queue, out, out_g)
+    got = out.transpose(0, 2, 1).reshape(-1, 4).astype(np.float64)
+    ctrl = np.stack([clip["x"], clip["y"], clip["w"]], -1).astype(np.float64).reshape(-1, 4, 4, 3)
+    ctrl = np.repeat(ctrl, 8, axis=0)
+    u, v = uv[:, 0].ravel().astype(np.float64), uv[:, 1].ravel().astype(np.float64)
+    want = reference.uv_footprint(ctrl, u, v)
+    size = np.abs(want).max(1)
+    ok = np.isfinite(size) & (size < 1.0)   # seen edge on, the inverse is ill-conditioned in float32
+    assert ok.mean() > 0.9
+    np.testing.assert_array_less(np.abs(got - want)[ok].max(1), 1e-3 * size[ok])
+
+    def project(uu, vv):
+        p = np.einsum("ni,nj,nijc->nc", bernstein(uu), bernstein(vv), ctrl)
+        return p[:, :2] / p[:, 2:]
+
+    from patchcl.bezier import bernstein
+    h = 1e-4   # of a sample, in central differences: far below the tolerance
+    for k, unit in ((0, (1.0, 0.0)), (2, (0.0, 1.0))):
+        du, dv = h * want[:, k], h * want[:, k + 1]
+        step = (project(u + du, v + dv) - project(u - du, v - dv)) / (2 * h)
+        np.testing.assert_allclose(step[ok], np.broadcast_to(unit, step.shape)[ok], atol=1e-3)
+
+
+def test_footprint_builds_into_both_shading_paths(teapot, stage):
+    """With HIT_FOOTPRINT on, write_tiles, write_leaves and shade.cl build (the hit's footprint is
+    wired into both paths' shading_hit, ready for a texture)."""
+    ctx = stage[0]
+    for owned in (True, False):
+        defines = {**stage[2]["defines"], "HIT_FOOTPRINT": True, "OWNED_TILES": owned}
+        names = ("write_tiles",) if owned else ("write_leaves",)
+        prog = cl.Program(ctx, devmod.program_source("subdivide")).build(
+            options=devmod.build_options("subdivide", defines))
+        assert set(names) <= {k.function_name for k in prog.all_kernels()}
+        prog = cl.Program(ctx, devmod.program_source("shade")).build(options=devmod.build_options("shade", defines))
+        assert "shade" in {k.function_name for k in prog.all_kernels()}

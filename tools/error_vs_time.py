@@ -18,7 +18,6 @@ import statistics
 import sys
 from pathlib import Path
 
-import numpy as np
 
 import patchcl
 from patchcl import metrics, truth

@@ -1,0 +1,115 @@
+"""Host side of kernels/frame.cl and the frame's buffers: the output planes (only those a render
+asks for, zero-copy where the device shares the host's memory), the z-buffer and hit records, the
+frame's clear, and the outputs read back."""
+from dataclasses import dataclass
+
+import numpy as np
+import pyopencl as cl
+
+from .device import KernelArgs
+
+
+@dataclass
+class Frame:
+    """One frame's inputs and buffers, as the stages read them: the sample grid, the pieces
+    (clip: raster-homogeneous, world: eye-relative world axes; n_pieces of them), the z-buffer
+    (zbuf) and hit records (zrec, None where write_tiles shades as it writes), and the kernels'
+    SHADING_ARGS and OUTPUT_ARGS (kernels/shading.h) by parameter name."""
+    width: int
+    height: int
+    near: float
+    clip: object
+    world: object
+    n_pieces: int
+    zbuf: object
+    zrec: object
+    shading: dict
+    outputs: dict
+
+
+def output_planes(renderer, defines, w, h):
+    """The output planes a render asks for: ({name: numpy array [row][column][...] float32}, {name:
+    buffer}), in the order of the kernels' OUTPUT_ARGS (kernels/shading.h): color (3), alpha, depth,
+    then normal (3) and patch_uv (3: piece, u, v) where AOV_NORMAL, AOV_UV."""
+    ctx = renderer.context
+    outputs = {"color": (3,), "alpha": (), "depth": ()}
+    if defines["AOV_NORMAL"]:
+        outputs["normal"] = (3,)
+    if defines["AOV_UV"]:
+        outputs["patch_uv"] = (3,)
+    # On a device sharing the host's memory (PoCL) the kernels write straight into the result arrays
+    # (CL_MEM_USE_HOST_PTR over page-aligned arrays; mapping them for reading copies nothing):
+    # 20 MB of copying at 1024x1024 saved. Elsewhere the planes are device buffers read back.
+    zero_copy = host_unified(renderer.device)
+    result = {name: _page_aligned((h, w) + shape) if zero_copy else np.empty((h, w) + shape, np.float32)
+              for name, shape in outputs.items()}
+    mf = cl.mem_flags
+    if zero_copy:
+        buffers = {name: cl.Buffer(ctx, mf.WRITE_ONLY | mf.USE_HOST_PTR, hostbuf=a) for name, a in result.items()}
+    else:
+        buffers = {name: renderer.buffer(name, a.nbytes) for name, a in result.items()}
+    return result, buffers
+
+
+def background(scene):
+    """The background colour as the kernels' float4."""
+    out = np.zeros(4, dtype=np.float32)
+    out[:3] = scene.background
+    return out
+
+
+class FrameClear:
+    """The frame stage before the leaves are written (kernels/frame.cl): where write_tiles owns the
+    tiles, the z-buffer's written mask reset (kernels/zbuffer.h: ZBUF_MASK; the keys are left as
+    they are) and every pixel the background; elsewhere the keys set empty. enqueue() returns the
+    launch's event."""
+
+    def __init__(self, renderer, kernels, frame, scene, owned, tiled):
+        self.queue, self.frame, self.owned, self.tiled = renderer.queue, frame, owned, tiled
+        if owned:
+            self.args = KernelArgs(kernels.clear_frame, zbuf=frame.zbuf, background=background(scene),
+                                   width=np.uint32(frame.width), height=np.uint32(frame.height), **frame.outputs)
+
+    def enqueue(self):
+        if not self.owned:
+            return cl.enqueue_fill_buffer(self.queue, self.frame.zbuf, np.uint8(0xFF), 0, 8 * self.tiled)
+        return cl.enqueue_nd_range_kernel(self.queue, self.args.kernel, (-(-self.frame.width // 8), self.frame.height),
+                                          None)
+
+
+def read_outputs(queue, result, buffers):
+    """The output planes into host memory once the kernels have written them: (result, [(stage,
+    event)])."""
+    zero_copy = host_unified(queue.device)
+    events, maps = [], []
+    for name, a in result.items():
+        if zero_copy:   # not blocking: one wait for all the maps (each blocking map was a round trip)
+            mapped, ev = cl.enqueue_map_buffer(queue, buffers[name], cl.map_flags.READ, 0, a.shape, a.dtype,
+                                               is_blocking=False)
+            maps.append(mapped)
+        else:
+            ev = cl.enqueue_copy(queue, a, buffers[name], is_blocking=False)
+        events.append(("readback", ev))
+    queue.finish()
+    for mapped in maps:
+        mapped.base.release(queue)
+    return result, events
+
+
+PAGE = 4096
+
+
+def host_unified(dev):
+    """Whether the device works in the host's memory (PoCL): its buffers are then host memory."""
+    try:
+        return bool(dev.host_unified_memory)   # deprecated since OpenCL 2.0; absent on some runtimes
+    except cl.Error:
+        return False
+
+
+def _page_aligned(shape):
+    """An empty float32 array of `shape` whose data starts on a page boundary."""
+    nbytes = 4 * int(np.prod(shape, dtype=np.int64))
+    raw = np.empty(nbytes + PAGE, dtype=np.uint8)
+    start = -raw.ctypes.data % PAGE
+    return raw[start:start + nbytes].view(np.float32).reshape(shape)
