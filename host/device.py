@@ -16,6 +16,7 @@ import pyopencl as cl
 
 from .bezier import (EDGE_TOL, FOLD_FLAT, FOLD_STARTS, PINCH, REFINE_ITERATIONS, REFINE_TOL, SORT_TILE,
                      STALL_LEVEL)
+from . import cpu as host_cpu
 from .options import SUBDIVISION_FORMS
 
 POCL_PLATFORM = "Portable Computing Language"
@@ -34,15 +35,15 @@ PROGRAM_FILES = {
 FILE_DEFINES = {
     "layout": (),
     "bound_split": ("MAX_LEVEL", "MAX_EYE_SPLITS", "STALL_LEVEL", "LEAF_SIZE", "LEAF_CATMULL", "REFINE", "FOLD_FLAT",
-                    "PINCH", "SUBDIVISION", "SORT_TILE", "TARGET_CLWB"),
-    "leaf_sort": ("TARGET_CLWB",),
+                    "PINCH", "SUBDIVISION", "SORT_TILE", "TARGET_ARCH"),
+    "leaf_sort": ("TARGET_ARCH",),
     "write_leaves": ("LEAF_SAMPLES", "REFINE", "REFINE_TOL", "REFINE_ITERATIONS", "EDGE_TOL", "FOLD_STARTS_S",
                      "FOLD_STARTS_T", "SUBDIVISION", "OWNED_TILES", "SORT_TILE", "ZBUF_ATOMIC64", "ZBUF_RELAXED_LOAD",
-                     "TARGET_CLWB", "N_DISTANT", "N_POINT", "HAS_SPECULAR", "SPECULAR_POWER", "SPECULAR_CUTOFF",
-                     "TWO_SIDED", "AOV_NORMAL", "AOV_UV", "HIT_FOOTPRINT"),
-    "commit": ("LEAF_SAMPLES", "ZBUF_ATOMIC64", "TARGET_CLWB"),
-    "frame": ("SORT_TILE", "AOV_NORMAL", "AOV_UV", "TARGET_CLWB"),
-    "shade": ("REFINE", "TARGET_CLWB", "SORT_TILE", "ZBUF_ATOMIC64", "N_DISTANT", "N_POINT", "HAS_SPECULAR", "SPECULAR_POWER", "SPECULAR_CUTOFF", "TWO_SIDED", "AOV_NORMAL", "AOV_UV", "HIT_FOOTPRINT"),
+                     "TARGET_ARCH", "N_DISTANT", "N_POINT", "HAS_SPECULAR", "SPECULAR_POWER", "SPECULAR_CUTOFF",
+                     "TWO_SIDED", "AOV_NORMAL", "AOV_UV", "HIT_FOOTPRINT", "PREFETCH"),
+    "commit": ("LEAF_SAMPLES", "ZBUF_ATOMIC64", "TARGET_ARCH"),
+    "frame": ("SORT_TILE", "AOV_NORMAL", "AOV_UV", "NONTEMPORAL_STORES", "TARGET_ARCH"),
+    "shade": ("REFINE", "TARGET_ARCH", "SORT_TILE", "ZBUF_ATOMIC64", "N_DISTANT", "N_POINT", "HAS_SPECULAR", "SPECULAR_POWER", "SPECULAR_CUTOFF", "TWO_SIDED", "AOV_NORMAL", "AOV_UV", "HIT_FOOTPRINT"),
 }
 PROGRAM_DEFINES = {p: tuple(dict.fromkeys(k for f in files for k in FILE_DEFINES[f]))
                    for p, files in PROGRAM_FILES.items()}
@@ -138,22 +139,21 @@ def has_relaxed_loads(dev):
         return False
 
 
-@functools.lru_cache(maxsize=None)
-def _cpu_flags():
-    """The host CPU's feature flags (Linux /proc/cpuinfo); empty where there is none."""
-    try:
-        text = Path("/proc/cpuinfo").read_text(encoding="utf-8", errors="replace")
-    except OSError:
-        return frozenset()
-    line = next((l for l in text.splitlines() if l.startswith("flags")), "")
-    return frozenset(line.partition(":")[2].split())
+def target_arch(dev):
+    """(TARGET_ARCH, why) for a device (kernels/target.h; host/cpu.py: target_arch): a PoCL CPU
+    device's kernels compiled for its kernel library's CPU, where that differs; else None."""
+    if not (POCL_PLATFORM in dev.platform.name and dev.type & cl.device_type.CPU):
+        return None, "not a PoCL CPU device"
+    return host_cpu.target_arch(dev.version)
 
 
-def adds_clwb(dev):
-    """Whether the kernels for this device get the CLWB target feature (kernels/target.h): a PoCL
-    CPU device, on a CPU that has CLWB."""
-    return (POCL_PLATFORM in dev.platform.name and bool(dev.type & cl.device_type.CPU)
-            and "clwb" in _cpu_flags())
+def device_traits(dev):
+    """What kernel_defines needs to know of a device, as its keyword arguments: cpu (a CPU device),
+    relaxed (has_relaxed_loads), arch (target_arch), x86 (a PoCL CPU device on x86-64, whose
+    clang takes x86 builtins: non-temporal stores, prefetches)."""
+    pocl_cpu = POCL_PLATFORM in dev.platform.name and bool(dev.type & cl.device_type.CPU)
+    return dict(cpu=bool(dev.type & cl.device_type.CPU), relaxed=has_relaxed_loads(dev), arch=target_arch(dev)[0],
+                x86=pocl_cpu and host_cpu.device_cpu(dev.version) is not None)
 
 
 @functools.lru_cache(maxsize=None)
@@ -189,7 +189,8 @@ _build_options = {}   # (program, defines) -> its build options, formatted once 
 def _make_build_options(name, defines):
     std = ["-cl-std=CL3.0"] if "ZBUF_RELAXED_LOAD" in PROGRAM_DEFINES[name] and defines["ZBUF_RELAXED_LOAD"] else []
     # -cl-kernel-arg-info: the host sets arguments by the names the kernels give them (KernelArgs)
-    return ([f"-D{k}={_format(defines[k])}" for k in PROGRAM_DEFINES[name]] + std
+    # a define whose value is None is left undefined (TARGET_ARCH: #ifdef)
+    return ([f"-D{k}={_format(defines[k])}" for k in PROGRAM_DEFINES[name] if defines[k] is not None] + std
             + ["-cl-kernel-arg-info", "-I", str(kernel_dir())])
 
 
@@ -291,12 +292,13 @@ class KernelArgs:
 _arg_names = {}   # cl.Kernel -> {parameter name: index}
 
 
-def kernel_defines(scene, options, atomic64, cpu=False, relaxed=False, clwb=False):
+def kernel_defines(scene, options, atomic64, cpu=False, relaxed=False, arch=None, x86=False):
     """The one dict of -D defines that specialises the kernels to a scene and its options.
     With options.specialise off every feature is compiled in: light counts become kernel arguments
     (N_DISTANT = N_POINT = -1), specular and both AOVs on (their buffers are then written too).
     cpu: the device is a CPU (owned_tiles); relaxed: it has relaxed atomic loads
-    (has_relaxed_loads); clwb: build with the CLWB feature (adds_clwb)."""
+    (has_relaxed_loads); arch: the CPU the kernels are compiled for (target_arch), or None; x86:
+    PoCL on x86-64 (device_traits)."""
     kinds = [light.kind for light in scene.lights]
     n_lit = kinds.count("distant") + kinds.count("point")
     used = set(np.asarray(scene.patch_material).tolist())
@@ -323,7 +325,9 @@ def kernel_defines(scene, options, atomic64, cpu=False, relaxed=False, clwb=Fals
         "SORT_TILE": SORT_TILE,
         "ZBUF_ATOMIC64": bool(atomic64),
         "ZBUF_RELAXED_LOAD": bool(relaxed) and not owned,  # write_tiles reads its tiles plainly
-        "TARGET_CLWB": bool(clwb),
+        "TARGET_ARCH": arch,
+        "NONTEMPORAL_STORES": bool(x86),   # the clear streams its background past the caches
+        "PREFETCH": bool(x86) and owned,   # write_tiles prefetches leaf records and output lines
         "N_DISTANT": -1 if every else kinds.count("distant"),
         "N_POINT": -1 if every else kinds.count("point"),
         "HAS_SPECULAR": every or (n_lit > 0 and any(scene.materials[m].ks > 0 for m in used)),

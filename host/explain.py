@@ -66,8 +66,9 @@ def _device_and_zbuffer(options):
     return dev, label, options.zbuffer == "atomic64", f"--zbuffer {options.zbuffer}"
 
 
-def features(scene, options, defines, zreason):
-    """[(feature, 'on'/'off'/value, why)], from the scene, the options and the defines."""
+def features(scene, options, defines, zreason, arch_why=""):
+    """[(feature, 'on'/'off'/value, why)], from the scene, the options and the defines (arch_why:
+    device.target_arch's reason)."""
     import numpy as np
     kinds = [l.kind for l in scene.lights]
     used = sorted(set(int(m) for m in np.unique(scene.patch_material))) if len(scene.patch_material) else []
@@ -116,8 +117,11 @@ def features(scene, options, defines, zreason):
          "leaves read the z-buffer that way: " + ("their tile's own" if d.get("OWNED_TILES") else "the device "
          + ("has" if d.get("ZBUF_RELAXED_LOAD") else "lacks") + " OpenCL C 3.0 device-scope atomics")
          + " (ZBUF_RELAXED_LOAD)"),
-        ("CLWB", onoff(d.get("TARGET_CLWB")), "PoCL on a CPU with CLWB: its kernel library's builtins are then "
-         "inlined (kernels/target.h, TARGET_CLWB)"),
+        ("target", d.get("TARGET_ARCH") or "the device's own", arch_why + " (kernels/target.h, TARGET_ARCH)"),
+        ("x86 memory", ", ".join(n for n, k in (("non-temporal stores", "NONTEMPORAL_STORES"), ("prefetches", "PREFETCH"))
+                                 if d.get(k)) or "plain",
+         "PoCL on x86-64: the clear streams past the caches, write_tiles prefetches leaf records and the "
+         "lines it writes (NONTEMPORAL_STORES, PREFETCH)"),
         ("refine", onoff(d.get("REFINE", options.refine)), "--refine (REFINE)"),
         ("leaf size", f"{options.leaf_size:g} sample{'s' * (options.leaf_size != 1)}",
          f"a leaf writes at most {d.get('LEAF_SAMPLES', '?')} samples (LEAF_SIZE, LEAF_SAMPLES)"),
@@ -242,14 +246,12 @@ def preprocess(name, options, cpp=None):
 def explain(scene, options, source=False, cpp=None):
     from . import device as devmod
     dev, label, atomic64, zreason = _device_and_zbuffer(options)
-    import pyopencl as cl
-    defines = devmod.kernel_defines(scene, options, atomic64,
-                                    cpu=dev is None or bool(dev.type & cl.device_type.CPU),
-                                    relaxed=dev is not None and devmod.has_relaxed_loads(dev),
-                                    clwb=dev is not None and devmod.adds_clwb(dev))
+    arch_why = devmod.target_arch(dev)[1] if dev is not None else "no device"
+    traits = devmod.device_traits(dev) if dev is not None else dict(cpu=True)
+    defines = devmod.kernel_defines(scene, options, atomic64, **traits)
     build = {name: devmod.build_options(name, defines) for name in devmod.PROGRAM_DEFINES}
     info = {"scene": scene.path, "device": label,
-            "features": [{"feature": f, "value": v, "why": w} for f, v, w in features(scene, options, defines, zreason)],
+            "features": [{"feature": f, "value": v, "why": w} for f, v, w in features(scene, options, defines, zreason, arch_why)],
             "defines": {k: (int(v) if isinstance(v, bool) else v) for k, v in defines.items()},
             "programs": {name: {"files": [f + ".cl" for f in devmod.PROGRAM_FILES[name]],
                                 "reads": list(devmod.PROGRAM_DEFINES[name]), "build_options": opts}

@@ -215,6 +215,7 @@ class Renderer:
         self.device = devmod.select_device(device if device is not None else self.options.device)
         self.context = devmod.shared_context(self.device)
         check_layout(self.context)
+        self.traits = devmod.device_traits(self.device)   # what the kernel defines need of it
         self.queue = cl.CommandQueue(self.context, properties=cl.command_queue_properties.PROFILING_ENABLE)
         self._kernels = {}   # (program, build options) -> device.Kernels, this Renderer's own
         self._buffers = {}   # role -> cl.Buffer, kept between frames
@@ -250,7 +251,6 @@ class Renderer:
         if not abs(scene.camera.near) < FLOAT32_MAX:
             raise RenderError(f"{_at(scene, 'camera.near')}: {scene.camera.near:g} is beyond float32 range")
         dev = self.device
-        cpu = bool(dev.type & cl.device_type.CPU)
         check_frame(scene, options, dev)
         atomic64 = _zbuffer_mode(dev, options)
         t0 = time.perf_counter()
@@ -269,8 +269,7 @@ class Renderer:
         host_ms = 1e3 * (time.perf_counter() - t0)
         t_build, built = time.perf_counter(), len(devmod._built)
         ctx, queue = self.context, self.queue
-        defines = devmod.kernel_defines(scene, options, atomic64, cpu=cpu,
-                                        relaxed=devmod.has_relaxed_loads(dev), clwb=devmod.adds_clwb(dev))
+        defines = devmod.kernel_defines(scene, options, atomic64, **self.traits)
         kernels = {name: self.kernels(name, defines) for name in ("subdivide", "commit", "shade")}
         limit = devmod.kernel_work_group_limit(kernels["subdivide"].bound_split, dev)
         if options.work_group_size > limit:

@@ -24,7 +24,7 @@
                            2 Catmull's adds and shifts along the same path, O(level).
                            docs/numerical-stability.md gives the float32 error of each.
      SORT_TILE       uint  the side of the screen tiles the leaf list is sorted by (leaf_key)
-     TARGET_CLWB     0|1   see target.h
+     TARGET_ARCH     see target.h
 
    The bound: with every control point in front of the near plane (w > near) the patch lies in the
    convex hull of its projected control points, so their box holds the subpatch's screen image.
@@ -353,6 +353,6 @@ __kernel void bound_split(
             pool[lbase + my_child + k] = kids[k];
 }
 
-#if TARGET_CLWB
+#ifdef TARGET_ARCH
 #pragma clang attribute pop
 #endif

@@ -7,7 +7,7 @@
    records (for shade.cl).
 
    Compile-time constants: LEAF_SAMPLES (slots per chunk item, see write_leaves.cl), ZBUF_ATOMIC64
-   (see zbuffer.h), TARGET_CLWB (see target.h). */
+   (see zbuffer.h), TARGET_ARCH (see target.h). */
 #include "target.h"
 #include "records.h"
 #include "zbuffer.h"
@@ -52,6 +52,6 @@ __kernel void commit(
     }
 }
 
-#if TARGET_CLWB
+#ifdef TARGET_ARCH
 #pragma clang attribute pop
 #endif

@@ -4,7 +4,7 @@
    into pixels comes here with anti-aliasing; at one sample per pixel the writes are the resolve.
    In: the background colour. Out: the mask, the output planes. Built with shade.cl as one program.
 
-   Compile-time constants: SORT_TILE, AOV_NORMAL, AOV_UV, TARGET_CLWB (see zbuffer.h, shading.h,
+   Compile-time constants: SORT_TILE, AOV_NORMAL, AOV_UV, NONTEMPORAL_STORES, TARGET_ARCH (see zbuffer.h, shading.h,
    target.h). */
 #include "target.h"
 #include "records.h"
@@ -48,6 +48,6 @@ __kernel void clear_frame(
 #endif
 }
 
-#if TARGET_CLWB
+#ifdef TARGET_ARCH
 #pragma clang attribute pop
 #endif

@@ -3,7 +3,7 @@
    In: each leaf's key (bound_split.cl: leaf_key). Out: tile_keys, and each tile's range in it.
    Next: write_leaves.cl takes the leaves tile by tile (CPUs) or in this order (GPUs).
 
-   Compile-time constants: TARGET_CLWB (see target.h). */
+   Compile-time constants: TARGET_ARCH (see target.h). */
 #include "target.h"
 
 /* The leaf list bucketed by screen tile on the device, with no host round trip: bucket_count
@@ -77,6 +77,6 @@ __kernel void bucket_sort(__global ulong* tile_keys, __global const uint* tile_s
         }
 }
 
-#if TARGET_CLWB
+#ifdef TARGET_ARCH
 #pragma clang attribute pop
 #endif

@@ -12,7 +12,7 @@
      REFINE        0|1   the leaves were refined (write_leaves.cl): the hit lies on the sample's ray
      N_DISTANT, N_POINT, HAS_SPECULAR, SPECULAR_POWER, SPECULAR_CUTOFF, TWO_SIDED, AOV_NORMAL,
      AOV_UV, HIT_FOOTPRINT  see shading.h
-     SORT_TILE, TARGET_CLWB  see zbuffer.h (ZBUF_INDEX), target.h */
+     SORT_TILE, TARGET_ARCH  see zbuffer.h (ZBUF_INDEX), target.h */
 #include "target.h"
 #include "records.h"
 #include "bezier.h"
@@ -62,6 +62,6 @@ __kernel void shade(
     write_pixel(&o, s, (float3)(col.x, col.y, col.z), Z, n, r.patch, u, v);
 }
 
-#if TARGET_CLWB
+#ifdef TARGET_ARCH
 #pragma clang attribute pop
 #endif

@@ -20,7 +20,8 @@
      AOV_UV        0|1   write the piece index and the hit's (u, v) on it (the host maps them to
                          the patch and its (u, v) in float64: host/render.py)
      HIT_FOOTPRINT 0|1   fill each hit's footprint in (u, v) (hit_footprint); on only where
-                         shading reads it (no shading does yet) */
+                         shading reads it (no shading does yet)
+     NONTEMPORAL_STORES 0|1  the clear's background in non-temporal stores (STORE8; PoCL on x86) */
 #ifndef PATCHCL_SHADING_H
 #define PATCHCL_SHADING_H
 
@@ -120,14 +121,10 @@ inline void write_background(const frame_outputs* o, uint s, float3 background)
 #endif
 }
 
-/* 8 floats at p, p 32-byte aligned when `aligned`: a non-temporal store on x86 CPUs (no read for
-   ownership of the line, and no cache pollution; weakly ordered: the writer fences after them,
-   shade.cl: clear_frame), else vstore8. */
-#if defined(__clang__) && defined(__x86_64__)
-#define NONTEMPORAL_STORES 1
-#else
-#define NONTEMPORAL_STORES 0
-#endif
+/* 8 floats at p, p 32-byte aligned when `aligned`: a non-temporal store where NONTEMPORAL_STORES
+   (clang on x86-64 only, host/device.py: device_traits; no read for ownership of the line, and no
+   cache pollution; weakly ordered: the writer fences after them, frame.cl: clear_frame), else
+   vstore8. */
 #if NONTEMPORAL_STORES
 #define STORE8(v, p, aligned)                                                                          \
     do {                                                                                               \

@@ -24,7 +24,9 @@
      ZBUF_ATOMIC64, ZBUF_RELAXED_LOAD  see zbuffer.h
      N_DISTANT, N_POINT, HAS_SPECULAR, SPECULAR_POWER, SPECULAR_CUTOFF, TWO_SIDED, AOV_NORMAL, AOV_UV,
      HIT_FOOTPRINT         see shading.h (write_tiles shades the samples it wins)
-     TARGET_CLWB     0|1   see target.h */
+     PREFETCH        0|1   write_tiles prefetches each leaf's record and the lines its box writes
+                           (PoCL on x86: __builtin_prefetch)
+     TARGET_ARCH     see target.h */
 #include "target.h"
 #include "records.h"
 #include "bezier.h"
@@ -122,12 +124,13 @@ inline void write_sample(__global ulong* zbuf, leaf_out out, uint* n, leaf_count
 }
 
 #if OWNED_TILES
-/* On x86, the key and output lines a leaf's box covers, prefetched for writing once it is known to
-   write some: the clear's non-temporal stores leave no output line in the caches, the keys of the
-   last frame are not in them either, and each leaf's first stores to a line had waited on it. */
+/* Where PREFETCH (PoCL on x86), the key and output lines a leaf's box covers, prefetched for writing
+   once it is known to write some: the clear's non-temporal stores leave no output line in the
+   caches, the keys of the last frame are not in them either, and each leaf's first stores to a line
+   had waited on it. */
 inline void prefetch_outputs(const frame_outputs* o, __global ulong* zbuf, sample_box box, uint ws)
 {
-#if NONTEMPORAL_STORES  /* clang on x86 (shading.h) */
+#if PREFETCH
     uint tiles_x = (ws + SORT_TILE - 1u) / SORT_TILE;
     for (int row = 0; row < box.nj; ++row) {
         uint j = (uint)(box.j0 + row), s0 = j * ws + (uint)box.i0, s1 = s0 + (uint)box.ni - 1u;
@@ -442,10 +445,10 @@ __kernel void write_tiles(
     if (ty >= tiles_y) return;
     leaf_counts c = {0u, 0u, 0u, 0u, 0.0f};
     /* The band's leaves are consecutive in tile_keys. The list is in the order bound_split appended
-       it, so each leaf's record is a cache miss: on x86 it is prefetched two leaves ahead. */
+       it, so each leaf's record is a cache miss: where PREFETCH it is prefetched two leaves ahead. */
     uint k = tile_start[ty * tiles_x + b * band], end = tile_end[ty * tiles_x + min((b + 1u) * band, tiles_x) - 1u];
     for (; k < end; ++k) {
-#if NONTEMPORAL_STORES  /* clang on x86 (shading.h) */
+#if PREFETCH
         if (k + 2u < end) {
             __global const leaf_record* ahead = leaves + (uint)tile_keys[k + 2u];
             __builtin_prefetch(ahead);
@@ -495,6 +498,6 @@ __kernel void write_leaves(
 }
 #endif
 
-#if TARGET_CLWB
+#ifdef TARGET_ARCH
 #pragma clang attribute pop
 #endif

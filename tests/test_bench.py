@@ -113,9 +113,8 @@ def test_explain_prints_defines_and_follows_the_scene(tmp_path, capsys):
     assert "-DHAS_SPECULAR=0" in plain["programs"]["shade"]["build_options"]
     assert plain["defines"] == {k: int(v) if isinstance(v, bool) else list(v) if isinstance(v, tuple) else v for k, v in
                                 patchcl.device.kernel_defines(patchcl.scene_from_dict(json.loads(
-                                    (tmp_path / "ks0.json").read_text())), patchcl.RenderOptions(), True, cpu=True,
-                                    relaxed=patchcl.device.has_relaxed_loads(patchcl.device.select_device(None)),
-                                    clwb=patchcl.device.adds_clwb(patchcl.device.select_device(None))).items()}
+                                    (tmp_path / "ks0.json").read_text())), patchcl.RenderOptions(), True,
+                                    **patchcl.device.device_traits(patchcl.device.select_device(None))).items()}
     generic = json.loads(_explain(tmp_path, capsys, 0, "--json", "--no-specialise"))
     assert generic["defines"]["HAS_SPECULAR"] == 1 and generic["defines"]["N_DISTANT"] == -1
     text = _explain(tmp_path, capsys, 0, "--aov", "normal", "--no-two-sided")

@@ -231,26 +231,48 @@ def test_bit_identical_across_runs_work_group_sizes_and_zbuffer_modes(teapot):
             assert a.tobytes() == b.tobytes(), kw
 
 
-def test_gpu_kernels_give_the_identical_image(teapot, monkeypatch):
+def test_gpu_kernels_give_the_identical_image(teapot):
     """The kernels as a GPU gets them (leaf_writes 'atomic': write_leaves with atomic z-buffer
     writes, commit and the shade pass; early z reading the z-buffer with relaxed atomic loads and,
-    as on a device without OpenCL C 3.0, with an atomic OR of 0) give the frame of the CPU's
-    (write_tiles, plain loads, CLWB where PoCL's builtins need it to inline): the z-buffer keeps
-    the least key."""
+    as on a device without OpenCL C 3.0, with an atomic OR of 0; no x86 builtins) give the frame
+    of the CPU's (write_tiles, plain loads, TARGET_ARCH where PoCL's builtins need it to inline,
+    non-temporal stores, prefetches): the z-buffer keeps the least key."""
     kw = dict(width=128, height=128, aovs=("uv", "normal"))
     dev = patchcl.device.select_device(None)
     cpu = _render(teapot, **kw)
     assert cpu.stats.defines["OWNED_TILES"] is True and cpu.stats.defines["ZBUF_RELAXED_LOAD"] is False
-    assert cpu.stats.defines["TARGET_CLWB"] is patchcl.device.adds_clwb(dev)
+    assert cpu.stats.defines["TARGET_ARCH"] == patchcl.device.target_arch(dev)[0]
     for relaxed in {False, patchcl.device.has_relaxed_loads(dev)}:
-        # a device with or without OpenCL C 3.0's relaxed atomic loads
-        monkeypatch.setattr(patchcl.device, "has_relaxed_loads", lambda dev, r=relaxed: r)
-        gpu = _render(teapot, leaf_writes="atomic", **kw)
+        renderer = patchcl.Renderer()
+        # a device with or without OpenCL C 3.0's relaxed atomic loads, and no x86
+        renderer.traits = {**renderer.traits, "relaxed": relaxed, "arch": None, "x86": False}
+        gpu = renderer.render(teapot, patchcl.RenderOptions(leaf_writes="atomic", **kw))
         assert gpu.stats.defines["OWNED_TILES"] is False
         assert gpu.stats.defines["ZBUF_RELAXED_LOAD"] is relaxed
         for a, b in ((cpu.color, gpu.color), (cpu.z, gpu.z), (cpu.patch, gpu.patch), (cpu.uv, gpu.uv),
                      (cpu.normal, gpu.normal)):
             assert a.tobytes() == b.tobytes(), relaxed
+
+
+def test_cpu_specific_paths_and_their_fallbacks_give_the_identical_image(teapot):
+    """Each CPU-specific path (TARGET_ARCH, NONTEMPORAL_STORES, PREFETCH: host/device.py:
+    device_traits) switched to its fallback, alone and all together, on write_tiles (the CPUs'
+    path): the frame of the default build, bit for bit, with and without refinement."""
+    renderer = patchcl.Renderer()
+    default = dict(renderer.traits)
+    fallbacks = [{"arch": None}, {"x86": False}, {"arch": None, "x86": False}]
+    for refine in (True, False):
+        opts = patchcl.RenderOptions(width=160, height=120, aovs=("uv", "normal"), refine=refine)
+        renderer.traits = default
+        base = renderer.render(teapot, opts)
+        assert base.stats.defines["NONTEMPORAL_STORES"] is default["x86"]
+        for change in fallbacks:
+            renderer.traits = {**default, **change}
+            r = renderer.render(teapot, opts)
+            assert r.stats.defines["TARGET_ARCH"] == renderer.traits["arch"]
+            assert r.stats.defines["PREFETCH"] is renderer.traits["x86"]
+            for name in ("color", "alpha", "z", "normal", "patch", "uv"):
+                assert getattr(base, name).tobytes() == getattr(r, name).tobytes(), (change, refine, name)
 
 
 def test_owned_tiles_give_the_identical_image(teapot, monkeypatch):

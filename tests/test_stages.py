@@ -91,7 +91,7 @@ def stage(teapot):
     ctx = devmod.shared_context(dev)
     queue = cl.CommandQueue(ctx)
     defines = devmod.kernel_defines(teapot, patchcl.RenderOptions(), devmod.has_atomic64(dev),
-                                    cpu=bool(dev.type & cl.device_type.CPU), clwb=devmod.adds_clwb(dev))
+                                    **devmod.device_traits(dev))
     prog = cl.Program(ctx, devmod.program_source("subdivide") + _REFINE_HARNESS + _CLASSIFY_HARNESS
                       + _FOOTPRINT_HARNESS).build(options=devmod.build_options("subdivide", defines))
     return ctx, queue, {"refine": prog, "classify": prog, "footprint": prog, "defines": defines}
