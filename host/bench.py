@@ -396,7 +396,7 @@ def scene_mismatches(scene, options, meta):
     return bad
 
 
-def _peer_dir(args):
+def peer_dir(args):
     if args.peer_dir:
         return Path(args.peer_dir)
     if os.environ.get("PATCHCL_PEER_DIR"):
@@ -407,7 +407,7 @@ def _peer_dir(args):
     return ROOT.parent / "shared" / "peers"
 
 
-def _run_peer(python, script, bpt, level, w, h, reps, warmup, prefix, timeout=300):
+def run_peer(python, script, bpt, level, w, h, reps, warmup, prefix, timeout=300):
     """One peer run; returns (result dict, None) or (None, one-line reason)."""
     cmd = [python, str(script), "--bpt", str(bpt), "--tess", str(level), "--width", str(w),
            "--height", str(h), "--reps", str(reps), "--warmup", str(warmup), "--out", str(prefix), "--json"]
@@ -445,8 +445,8 @@ def bench_peers(scene, args, base, rows, results):
     import numpy as np
     out = {"python": args.peer_python or os.environ.get("PATCHCL_PEER_PYTHON") or sys.executable,
            "runs": []}
-    peer_dir = _peer_dir(args)
-    script = peer_dir / PEER_SCRIPT
+    folder = peer_dir(args)
+    script = folder / PEER_SCRIPT
     out["script"] = str(script)
     if not script.is_file():
         out["error"] = f"no peer renderer at {script} (set --peer-dir or PATCHCL_PEER_DIR)"
@@ -461,7 +461,7 @@ def bench_peers(scene, args, base, rows, results):
             for level in args.peer_levels:
                 _say(args, f"peer: {w}x{h}, tessellation level {level}")
                 prefix = Path(tmp, f"gl{level}_{w}x{h}")
-                res, err = _run_peer(out["python"], script, bpt, level, w, h, args.runs, max(1, args.warmup),
+                res, err = run_peer(out["python"], script, bpt, level, w, h, args.runs, max(1, args.warmup),
                                      prefix)
                 if err:
                     out["error"] = f"the peer renderer cannot start ({err})" if not out["runs"] else err

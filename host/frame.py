@@ -2,6 +2,9 @@
 asks for, zero-copy where the device shares the host's memory), the z-buffer and hit records, the
 frame's clear, and the outputs read back."""
 from dataclasses import dataclass
+import mmap
+import threading
+import weakref
 
 import numpy as np
 import pyopencl as cl
@@ -41,7 +44,7 @@ def output_planes(renderer, defines, w, h):
     # (CL_MEM_USE_HOST_PTR over page-aligned arrays; mapping them for reading copies nothing):
     # 20 MB of copying at 1024x1024 saved. Elsewhere the planes are device buffers read back.
     zero_copy = host_unified(renderer.device)
-    result = {name: _page_aligned((h, w) + shape) if zero_copy else np.empty((h, w) + shape, np.float32)
+    result = {name: renderer.planes.array((h, w) + shape) if zero_copy else np.empty((h, w) + shape, np.float32)
               for name, shape in outputs.items()}
     mf = cl.mem_flags
     if zero_copy:
@@ -107,9 +110,45 @@ def host_unified(dev):
         return False
 
 
-def _page_aligned(shape):
-    """An empty float32 array of `shape` whose data starts on a page boundary."""
-    nbytes = 4 * int(np.prod(shape, dtype=np.int64))
-    raw = np.empty(nbytes + PAGE, dtype=np.uint8)
-    start = -raw.ctypes.data % PAGE
-    return raw[start:start + nbytes].view(np.float32).reshape(shape)
+class PlanePool:
+    """Page-aligned float32 arrays for the output planes, whose memory is reused once every array
+    of a frame that views it is gone. New memory costs a page fault per 4 KiB at its first write
+    (the clear's), 3.7 us each on the 2-core development machine, 19 ms per 20 MB, and more where
+    two threads fault at once; malloc reuses freed blocks only below its mmap threshold (at most 32
+    MiB, a 2048x2048 colour plane is 48 MiB). A frame whose arrays the caller keeps gets new memory,
+    as before. At most keep_bytes of free blocks are kept."""
+
+    def __init__(self, keep_bytes=2**30):
+        self.keep_bytes, self._free, self._lock = keep_bytes, {}, threading.Lock()
+
+    def array(self, shape):
+        nbytes = 4 * int(np.prod(shape, dtype=np.int64))
+        size = max(PAGE, -(-nbytes // PAGE) * PAGE)
+        with self._lock:
+            blocks = self._free.get(size)
+            block = blocks.pop() if blocks else None
+        if block is None:
+            block = mmap.mmap(-1, size)   # anonymous, page-aligned
+        raw = np.frombuffer(block, dtype=np.float32, count=nbytes // 4)
+        weakref.finalize(raw, self._give_back, size, block)   # raw: the base of every view of it
+        return raw.reshape(shape)
+
+    def _give_back(self, size, block):
+        with self._lock:
+            if sum(k * len(v) for k, v in self._free.items()) + size <= self.keep_bytes:
+                self._free.setdefault(size, []).append(block)
+                return
+        _close(block)
+
+    def clear(self):
+        with self._lock:
+            blocks, self._free = [b for v in self._free.values() for b in v], {}
+        for b in blocks:
+            _close(b)
+
+
+def _close(block):
+    try:
+        block.close()
+    except BufferError:   # an array dying right now still exports it: freed with it
+        pass

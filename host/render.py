@@ -30,7 +30,7 @@ from .bound_split import worklist_bytes
 from .camera import make_view
 from .options import AOV_NAMES, RenderOptions
 from .patches import PIECE_RATIO, RangeError, make_pieces, to_clip, to_world
-from .frame import Frame, FrameClear, host_unified, output_planes, read_outputs
+from .frame import Frame, FrameClear, PlanePool, host_unified, output_planes, read_outputs
 from .layout import check_layout
 from .records import HIT_RECORD
 from .scene import FLOAT32_MAX
@@ -59,6 +59,9 @@ class RenderStats:
     launches: dict                        # stage -> number of launches
     build_ms: float                       # program builds (0 when cached in this process)
     total_ms: float                       # wall time of render(), builds excluded
+    device_span_ms: float                 # first command's start to the last one's end: less the stages'
+                                          # sum, the device's idle time inside the frame (host round
+                                          # trips, thread wake-ups)
     root_level: int                       # each piece started as its 2^L x 2^L subpatches (subdivide.root_level)
     items_per_level: list                 # subpatches processed at each level, from those roots
     counts: dict                          # subpatch classes (records.py: STAT_NAMES)
@@ -216,9 +219,11 @@ class Renderer:
         self.context = devmod.shared_context(self.device)
         check_layout(self.context)
         self.traits = devmod.device_traits(self.device)   # what the kernel defines need of it
+        self.hold_queue = True   # hold the queue until the first launch (a measurement knob, tools/cpu_report.py)
         self.queue = cl.CommandQueue(self.context, properties=cl.command_queue_properties.PROFILING_ENABLE)
         self._kernels = {}   # (program, build options) -> device.Kernels, this Renderer's own
         self._buffers = {}   # role -> cl.Buffer, kept between frames
+        self.planes = PlanePool(KEEP_BUFFER_BYTES)   # the result arrays' memory, reused (zero-copy devices)
 
     def kernels(self, name, defines):
         """The kernels of program `name` (device.PROGRAM_FILES) built for these defines."""
@@ -239,9 +244,12 @@ class Renderer:
         return buf
 
     def release(self, keep_bytes=0):
-        """Free the kept buffers, unless they take at most keep_bytes in all."""
+        """Free the kept buffers, unless they take at most keep_bytes in all (and, with keep_bytes
+        0, the free memory of the result arrays)."""
         if sum(buf.size for buf in self._buffers.values()) > keep_bytes:
             self._buffers.clear()
+        if not keep_bytes:
+            self.planes.clear()
 
     def render(self, scene, options=None):
         """Render a scene.Scene with RenderOptions (default: the Renderer's); returns a RenderResult."""
@@ -294,6 +302,8 @@ class Renderer:
                              f"{[float(c) for c in view.eye]}) once projected; {e.count} pieces do") from None
         try:
             cl.enqueue_barrier(queue, wait_for=[hold])
+            if not self.hold_queue:
+                devmod.release(hold)
             world_np = to_world(pieces.ctrl, view)
             mf = cl.mem_flags
             events = []
@@ -325,17 +335,19 @@ class Renderer:
         total_ms = host_ms + 1e3 * (time.perf_counter() - t0)
         self.release(KEEP_BUFFER_BYTES)
 
-        stage_ms, launches = {}, {}
+        stage_ms, launches, first, last = {}, {}, None, None
         for stage, ev in events + sub.events + read_events:
             # get_profiling_info, not ev.profile.*: a tenth of the host time for the frame's 20-odd events
-            stage_ms[stage] = stage_ms.get(stage, 0.0) + 1e-6 * (ev.get_profiling_info(PROFILE_END)
-                                                                  - ev.get_profiling_info(PROFILE_START))
+            start, end = ev.get_profiling_info(PROFILE_START), ev.get_profiling_info(PROFILE_END)
+            stage_ms[stage] = stage_ms.get(stage, 0.0) + 1e-6 * (end - start)
             launches[stage] = launches.get(stage, 0) + 1
+            first, last = min(start, first or start), max(end, last or end)
         stats = RenderStats(
             device=devmod.describe(dev), width=width, height=height, patches=len(scene.patches),
             pieces=len(clip_np), pieces_culled=pieces.culled,
             zbuffer="atomic64" if atomic64 else "two-pass", defines=defines, stage_ms=stage_ms,
-            launches=launches, build_ms=build_ms, total_ms=total_ms, items_per_level=sub.items_per_level,
+            launches=launches, build_ms=build_ms, total_ms=total_ms,
+            device_span_ms=1e-6 * (last - first), items_per_level=sub.items_per_level,
             counts=sub.counts, root_level=sub.root_level, chunks=sub.chunks, peak_worklist_bytes=sub.peak_bytes,
             budget_bytes=sub.bytes_budget, covered_pixels=sub.covered,
             samples_written=sub.samples_written, samples_rejected=sub.samples_rejected,

@@ -647,3 +647,33 @@ def test_two_renderers_in_two_threads_give_the_single_thread_frames(teapot):
         for r in got[k]:
             for name in ("color", "z", "patch", "uv"):
                 assert getattr(r, name).tobytes() == getattr(want[k], name).tobytes(), (k, name)
+
+
+def test_result_arrays_reuse_memory_only_once_dropped(teapot):
+    """frame.PlanePool: a frame's result arrays get the memory of arrays dropped before (no new
+    pages to fault in), and never memory that a result still alive views: a kept frame keeps its
+    pixels through later frames of another view."""
+    import dataclasses
+    from patchcl.frame import PlanePool
+    pool = PlanePool()
+    a = pool.array((64, 64, 3))
+    addr = a.ctypes.data
+    b = pool.array((64, 64, 3))
+    assert b.ctypes.data != addr                      # a is alive: new memory
+    view = a[10:20]
+    del a
+    assert pool.array((64, 64, 3)).ctypes.data != addr   # a view keeps it
+    del view
+    assert pool.array((64, 64, 3)).ctypes.data == addr   # dropped: reused
+    renderer = patchcl.Renderer()
+    opts = patchcl.RenderOptions(width=96, height=96, aovs=("normal", "uv"))
+    kept = renderer.render(teapot, opts)
+    copies = {n: getattr(kept, n).copy() for n in ("color", "alpha", "z", "normal")}
+    other = dataclasses.replace(teapot, camera=dataclasses.replace(teapot.camera, fov_y=20.0))
+    for _ in range(3):
+        r = renderer.render(other, opts)
+        assert r.color.ctypes.data != kept.color.ctypes.data
+        assert not np.array_equal(r.z, kept.z)
+        del r
+    for n, c in copies.items():
+        assert getattr(kept, n).tobytes() == c.tobytes(), n
