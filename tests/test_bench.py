@@ -194,3 +194,19 @@ def test_ab_trees_compares_a_tree_with_itself_and_refuses_a_folder_that_is_not_o
     assert len(lines) == 3 and lines[1].startswith("A (installed): frame ") and "x), fastest" in lines[2]
     p = run(sys.executable, str(ROOT / "tools" / "ab_trees.py"), str(tmp_path), "--runs", "1")
     assert p.returncode != 0 and f"{tmp_path}: not a patchcl source tree" in p.stderr
+
+
+@pytest.mark.slow
+def test_cpu_report_names_the_target_and_every_variant_keeps_the_frame(tmp_path):
+    """tools/cpu_report.py at 48x48 (its thread scaling and CPU-specific variants): the CPU section
+    names the target that device.target_arch chooses, each thread count renders, and every variant
+    (each CPU-specific path off, the knobs) gives the default's frame."""
+    p = run(sys.executable, str(ROOT / "tools" / "cpu_report.py"), "--size", "48", "--frames", "3", "--skip",
+            "machine,peer", "--json-out", str(tmp_path / "r.json"))
+    assert p.returncode == 0, p.stderr
+    rep = json.loads((tmp_path / "r.json").read_text())
+    dev = patchcl.device.select_device(None)
+    assert rep["cpu"]["target_arch"] == patchcl.device.target_arch(dev)[0]
+    assert f"TARGET_ARCH: `{rep['cpu']['target_arch']}`" in p.stdout
+    assert all("median_ms" in row for row in rep["threads"].values()) and len(rep["threads"]) == dev.max_compute_units
+    assert len(rep["toggles"]) >= 10 and all(v["identical"] for v in rep["toggles"].values()), rep["toggles"]
