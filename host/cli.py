@@ -69,7 +69,7 @@ def _render(args):
     from . import load_scene, memory, render, write_image
     from .device import select_device
     from .output import check_output_path
-    from .render import check_frame
+    from .render import check_frame, sampling
     kind = check_output_path(args.output)
     if not args.verify_max_seconds > 0:
         raise ValueError(f"--verify-max-seconds: expected a number of seconds > 0, got {args.verify_max_seconds:g}")
@@ -82,6 +82,11 @@ def _render(args):
     written_aovs = options.aovs
     if args.verify:
         from . import truth
+        n, name, _, resolving = sampling(scene, options)
+        if resolving:
+            raise ValueError(f"--verify: compares one sample a pixel, at its centre, with the float64 truth; this "
+                             f"render has {n}x{n} samples a pixel and the {name} filter: verify with --samples 1 "
+                             f"--filter box")
         if w * h > VERIFY_MAX_SAMPLES:
             raise ValueError(f"--verify: the float64 truth casts at most {VERIFY_MAX_SAMPLES} samples "
                              f"(4096x4096); {w}x{h} is {w * h}: verify at a smaller --width/--height")

@@ -30,10 +30,12 @@ class Frame:
     outputs: dict
 
 
-def output_planes(renderer, defines, w, h):
+def output_planes(renderer, defines, w, h, n=None):
     """The output planes a render asks for: ({name: numpy array [row][column][...] float32}, {name:
-    buffer}), in the order of the kernels' OUTPUT_ARGS (kernels/shading.h): color (3), alpha, depth,
-    then normal (3) and patch_uv (3: piece, u, v) where AOV_NORMAL, AOV_UV."""
+    buffer of the pixels}, {name: buffer of the samples}), in the order of the kernels' OUTPUT_ARGS
+    (kernels/shading.h): color (3), alpha, depth, then normal (3) and patch_uv (3: piece, u, v)
+    where AOV_NORMAL, AOV_UV. n: where the samples are resolved into pixels (resolve), the samples
+    per axis: the samples' planes are then device buffers of their own, else the pixels'."""
     ctx = renderer.context
     outputs = {"color": (3,), "alpha": (), "depth": ()}
     if defines["AOV_NORMAL"]:
@@ -51,7 +53,28 @@ def output_planes(renderer, defines, w, h):
         buffers = {name: cl.Buffer(ctx, mf.WRITE_ONLY | mf.USE_HOST_PTR, hostbuf=a) for name, a in result.items()}
     else:
         buffers = {name: renderer.buffer(name, a.nbytes) for name, a in result.items()}
-    return result, buffers
+    if n is None:
+        return result, buffers, buffers
+    samples = {name: renderer.buffer("sample_" + name, 4 * n * n * a.size) for name, a in result.items()}
+    return result, buffers, samples
+
+
+class Resolve:
+    """kernels/frame.cl: resolve, the samples of a frame.Frame (n x n a pixel) filtered into the
+    pixels' buffers (host/filters.py: the weights, and the NumPy twin)."""
+
+    def __init__(self, renderer, kernels, frame, pixels, n, w, h, k0, weights):
+        self.queue, self.w, self.h = renderer.queue, w, h
+        self.weights = cl.Buffer(renderer.context, cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR,
+                                 hostbuf=np.ascontiguousarray(weights, dtype=np.float32))
+        samples = {"s_" + name: buf for name, buf in frame.outputs.items()}
+        self.args = KernelArgs(kernels.resolve, weights=self.weights, k0=np.int32(k0), taps=np.int32(len(weights)),
+                               n=np.uint32(n), width=np.uint32(w), height=np.uint32(h), **samples, **pixels)
+
+    def enqueue(self):
+        lx, ly = 16, 4
+        return cl.enqueue_nd_range_kernel(self.queue, self.args.kernel, (-(-self.w // lx) * lx, -(-self.h // ly) * ly),
+                                          None)
 
 
 def background(scene):

@@ -42,24 +42,29 @@ def zbuffer_bytes(width, height, tile, owned):
     return 8 * tiled + (4 * (tiled // min(tile, 32)) if owned else 0)
 
 
-def frame_bytes(width, height, n_aovs, owned, tile):
-    """(device frame-buffer bytes, the largest single buffer): where write_tiles owns the tiles
-    (OWNED_TILES) the z-buffer with its mask, else the keys and the hit records; then the outputs."""
-    tiled = tiled_samples(width, height, tile)
-    largest = zbuffer_bytes(width, height, tile, True) if owned else tiled * HIT_RECORD.itemsize
-    total = largest + (0 if owned else tiled * 8) + width * height * (OUTPUT_BYTES + AOV_BYTES * n_aovs)
-    return total, largest
+def frame_bytes(width, height, n_aovs, owned, tile, n=1, resolve=False):
+    """(device frame-buffer bytes, the largest single buffer) of a width x height image of n x n
+    samples per pixel: where write_tiles owns the tiles (OWNED_TILES) the z-buffer with its mask,
+    else the keys and the hit records; then the outputs of every sample and, where the samples are
+    resolved into pixels (resolve), the pixels' outputs too."""
+    sw, sh = n * width, n * height
+    tiled = tiled_samples(sw, sh, tile)
+    largest = zbuffer_bytes(sw, sh, tile, True) if owned else tiled * HIT_RECORD.itemsize
+    per = OUTPUT_BYTES + AOV_BYTES * n_aovs
+    total = largest + (0 if owned else tiled * 8) + sw * sh * per + (width * height * per if resolve else 0)
+    return total, max(largest, sw * sh * 12)
 
 
-def render_bytes(width, height, n_patches, aovs, worklist_bytes, unified, owned, tile):
+def render_bytes(width, height, n_patches, aovs, worklist_bytes, unified, owned, tile, samples=1, resolve=False):
     """Host bytes of one render: the returned arrays and their conversion; where the device shares
-    the host's memory (unified), the frame buffers and the worklist too."""
+    the host's memory (unified), the frame buffers (of samples x samples per pixel) and the
+    worklist too."""
     n = width * height
     total = FIXED_BYTES + n_patches * PATCH_BYTES + n * (OUTPUT_BYTES + AOV_BYTES * len(aovs))
     if "uv" in aovs:
         total += n * UV_RESULT_BYTES
     if unified:
-        device, _ = frame_bytes(width, height, len(aovs), owned, tile)
+        device, _ = frame_bytes(width, height, len(aovs), owned, tile, samples, resolve)
         total += device - n * (OUTPUT_BYTES + AOV_BYTES * len(aovs)) + worklist_bytes
     return total
 

@@ -4,11 +4,15 @@ back by from_args(), so the flags and the options never disagree."""
 import argparse
 from dataclasses import dataclass, field, fields
 
+from .filters import FILTERS
+
 AOV_NAMES = ("normal", "uv")
 ZBUFFER_MODES = ("auto", "atomic64", "two-pass")
 SUBDIVISION_FORMS = ("restriction", "casteljau", "catmull")
 LEAF_WRITES = ("auto", "owned", "atomic")
 MIN_LEAF_SIZE, MAX_LEAF_SIZE = 1.0 / 64, 16.0  # samples; a leaf writes at most (MAX_LEAF_SIZE + 1)^2 samples
+MAX_SAMPLES = 16  # per axis: 256 samples a pixel
+MAX_FILTER_WIDTH = 16.0  # pixels
 MAX_BUDGET_MIB = 2**24  # 16 TiB: beyond any device; the pool is capped by the device's allocation limit
 
 
@@ -26,6 +30,13 @@ class RenderOptions:
                                     "'patchcl devices'), or a piece of the platform or device name; "
                                     "default: PYOPENCL_CTX if set, else PoCL's CPU device", type=str, bench=False)
     aovs: tuple = _opt((), "extra outputs, comma-separated: normal (N.x N.y N.z), uv (patch u v)")
+    samples: int | None = _opt(None, f"samples per pixel along each axis, 1..{MAX_SAMPLES} (n x n a pixel, at "
+                                     "i + (a + 0.5)/n; default: the scene's image.samples, else 1)", type=int)
+    filter: str | None = _opt(None, "the reconstruction filter of many samples: " + ", ".join(FILTERS)
+                                    + " (default: the scene's image.filter, else box)", type=str, choices=FILTERS)
+    filter_width: float | None = _opt(None, "the filter's width in pixels (default: the scene's "
+                                            "image.filter_width, else pbrt-v3's: box 1, lanczos 8, others 4)",
+                                      type=float)
     leaf_size: float = _opt(16.0, "leaf test: subdivide until a subpatch's screen bound is at most this many "
                                  "samples wide (1 = Catmull's test: a bound holding one sample is a leaf "
                                  "too); a leaf writes every sample its bound holds", type=float)
@@ -73,6 +84,16 @@ class RenderOptions:
                      "max_subpatches_per_sample"):
             if isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name}: expected an integer, got {getattr(self, name)!r}")
+        if self.samples is not None and (isinstance(self.samples, bool) or not isinstance(self.samples, int)
+                                         or not 1 <= self.samples <= MAX_SAMPLES):
+            raise ValueError(f"samples: expected an integer in 1..{MAX_SAMPLES} (per axis), got {self.samples!r}")
+        if self.filter is not None and self.filter not in FILTERS:
+            raise ValueError(f"filter: expected one of {', '.join(FILTERS)}, got {self.filter!r}")
+        if self.filter_width is not None and (isinstance(self.filter_width, bool)
+                                              or not isinstance(self.filter_width, (int, float))
+                                              or not 0 < self.filter_width <= MAX_FILTER_WIDTH):
+            raise ValueError(f"filter_width: expected a number of pixels in (0, {MAX_FILTER_WIDTH:g}], "
+                             f"got {self.filter_width!r}")
         for name in ("width", "height", "work_group_size", "max_subpatches_per_sample"):
             v = getattr(self, name)
             if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 1):

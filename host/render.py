@@ -25,12 +25,12 @@ import numpy as np
 import pyopencl as cl
 
 from . import device as devmod
-from . import memory
+from . import filters, memory
 from .bound_split import worklist_bytes
 from .camera import make_view
 from .options import AOV_NAMES, RenderOptions
 from .patches import PIECE_RATIO, RangeError, make_pieces, to_clip, to_world
-from .frame import Frame, FrameClear, PlanePool, host_unified, output_planes, read_outputs
+from .frame import Frame, FrameClear, PlanePool, Resolve, host_unified, output_planes, read_outputs
 from .layout import check_layout
 from .records import HIT_RECORD
 from .scene import FLOAT32_MAX
@@ -76,6 +76,9 @@ class RenderStats:
     leaf_sorts: int                       # times the leaf list was sorted front to back and written
     error_bound_px: float                 # guaranteed sample-to-surface distance (device.error_bound)
     max_error_px: float                   # the largest such distance measured over written samples
+    samples: int = 1                      # per axis: n x n a pixel (render.sampling)
+    filter: str = "box"                   # the reconstruction filter, and its radius in pixels
+    filter_radius: float = 0.5
 
     @property
     def leaves(self):
@@ -84,7 +87,9 @@ class RenderStats:
     def table(self):
         """The --stats report as text."""
         lines = [f"device       {self.device}",
-                 f"image        {self.width}x{self.height}, {self.patches} patches, z-buffer {self.zbuffer}",
+                 f"image        {self.width}x{self.height}, {self.patches} patches, z-buffer {self.zbuffer}"
+                 + (f", {self.samples}x{self.samples} samples a pixel, {self.filter} filter {2 * self.filter_radius:g} px wide"
+                    if self.samples > 1 or self.filter != "box" else ""),
                  f"pieces       {self.pieces} after the host's float64 splits, {self.pieces_culled} culled there",
                  f"time         {self.total_ms:.2f} ms total"
                  + (f" (program builds {self.build_ms:.1f} ms more, not in it; a first render in a process "
@@ -101,7 +106,7 @@ class RenderStats:
         lines += [f"leaves       {c['leaves']}, {self.samples_written} samples written"
                   + (f", {self.samples_rejected} rejected by refinement" if self.samples_rejected else "")
                   + (f", {self.samples_occluded} skipped behind nearer surfaces" if self.samples_occluded else "")
-                  + f", {self.covered_pixels} pixels covered",
+                  + f", {self.covered_pixels} {'samples' if self.samples > 1 else 'pixels'} covered",
                   f"error        written sample to its surface point: at most {self.error_bound_px:.3g} px "
                   f"by the settings, {self.max_error_px:.3g} px measured",
                   f"splits       {c['splits']} screen, {c['eye_splits']} at the near plane",
@@ -174,6 +179,20 @@ def _at(scene, key):
     return f"{scene.path}: {key}" if scene.path else key
 
 
+def sampling(scene, options):
+    """(n, filter, radius, resolve) of a render: samples per axis, the filter and its radius in
+    pixels (options first, then the scene's image keys; a filter named by the options takes its
+    default width unless the options give one), and whether samples are resolved into
+    pixels (all but one sample per pixel with the box of width 1: the samples are the pixels)."""
+    n = options.samples or scene.samples
+    name = options.filter or scene.filter
+    width = options.filter_width
+    if width is None and name == scene.filter:   # the scene's width belongs to the scene's filter
+        width = scene.filter_width
+    radius = filters.radius_of(name, width)
+    return n, name, radius, not (n == 1 and name == "box" and radius == 0.5)
+
+
 def check_frame(scene, options, dev, extra_bytes=0, output=None):
     """The checks made before a render allocates anything large: its frame buffers within the
     device's memory (RenderError), and the host memory of the render, plus `extra_bytes` (the
@@ -185,15 +204,20 @@ def check_frame(scene, options, dev, extra_bytes=0, output=None):
     cpu = bool(dev.type & cl.device_type.CPU)
     owned = devmod.owned_tiles(options, cpu)
     aovs = options.aovs if options.specialise else AOV_NAMES
-    frame, largest = memory.frame_bytes(width, height, len(aovs), owned, devmod.SORT_TILE)
+    n, _, _, resolving = sampling(scene, options)
+    what = f"a {width}x{height} image" + (f" of {n}x{n} samples a pixel" if n > 1 else "")
+    if n > 1:
+        size_key += ", samples" + ("" if options.samples else f" ({_at(scene, 'image.samples')})")
+    frame, largest = memory.frame_bytes(width, height, len(aovs), owned, devmod.SORT_TILE, n, resolving)
     limit = min(dev.global_mem_size * MAX_FRAME_BYTES_FRACTION, dev.max_mem_alloc_size * 4)
     if (frame > limit or largest > dev.max_mem_alloc_size
-            or memory.tiled_samples(width, height, devmod.SORT_TILE) >= 2**32):
-        raise RenderError(f"{size_key}: a {width}x{height} image needs {frame / 2**30:.2f} GiB of frame buffers; "
+            or memory.tiled_samples(n * width, n * height, devmod.SORT_TILE) >= 2**32):
+        raise RenderError(f"{size_key}: {what} needs {frame / 2**30:.2f} GiB of frame buffers; "
                           f"{devmod.describe(dev)} allows {limit / 2**30:.2f} GiB")
     needed = memory.render_bytes(width, height, len(scene.patches), aovs, worklist_bytes(options, dev),
-                                 host_unified(dev), owned, devmod.SORT_TILE)
-    memory.check(needed + extra_bytes, f"{size_key}: a {width}x{height} render" + (f" to {output}" if output else ""))
+                                 host_unified(dev), owned, devmod.SORT_TILE, n, resolving)
+    memory.check(needed + extra_bytes, f"{size_key}: a {width}x{height} render" + (f" of {n}x{n} samples a pixel" if n > 1 else "")
+                 + (f" to {output}" if output else ""))
 
 
 KEEP_BUFFER_BYTES = 2**30  # a Renderer frees its kept buffers after a frame whose buffers exceed this
@@ -262,9 +286,11 @@ class Renderer:
         check_frame(scene, options, dev)
         atomic64 = _zbuffer_mode(dev, options)
         t0 = time.perf_counter()
-        view = make_view(scene.camera, width, height)
+        n, filter_name, radius, resolving = sampling(scene, options)
+        sw, sh = n * width, n * height   # the sample grid: the subdivision's raster
+        view = make_view(scene.camera, sw, sh)
         fov_key = _at(scene, "camera.fov_y")
-        if not view.focal_px < FLOAT32_MAX / max(width, height):
+        if not view.focal_px < FLOAT32_MAX / max(sw, sh):
             raise RenderError(f"{fov_key}: {scene.camera.fov_y:g} degrees: the focal length, {view.focal_px:g} "
                               f"pixels, is beyond float32 range")
         pieces = make_pieces(scene.patches, view)
@@ -310,15 +336,15 @@ class Renderer:
             clip_g = cl.Buffer(ctx, mf.READ_ONLY, max(1, clip_np.nbytes))
             if len(clip_np):
                 events.append(("upload", cl.enqueue_copy(queue, clip_g, clip_np, is_blocking=False)))
-            tiled = memory.tiled_samples(width, height, defines["SORT_TILE"])
+            tiled = memory.tiled_samples(sw, sh, defines["SORT_TILE"])
             owned = defines["OWNED_TILES"]
-            zbuf_g = self.buffer("zbuf", memory.zbuffer_bytes(width, height, defines["SORT_TILE"], owned))
-            images, outputs_g = output_planes(self, defines, width, height)
+            zbuf_g = self.buffer("zbuf", memory.zbuffer_bytes(sw, sh, defines["SORT_TILE"], owned))
+            images, pixels_g, outputs_g = output_planes(self, defines, width, height, n if resolving else None)
             zrec_g = None if owned else self.buffer("zrec", HIT_RECORD.itemsize * tiled)
             world_g = cl.Buffer(ctx, mf.READ_ONLY, max(1, world_np.nbytes))
             if len(world_np):
                 events.append(("upload", cl.enqueue_copy(queue, world_g, world_np, is_blocking=False)))
-            frame = Frame(width=width, height=height, near=view.near, clip=clip_g, world=world_g,
+            frame = Frame(width=sw, height=sh, near=view.near, clip=clip_g, world=world_g,
                           n_pieces=len(clip_np), zbuf=zbuf_g, zrec=zrec_g,
                           shading=shading_args(ctx, scene, pieces, view), outputs=outputs_g)
             clear = FrameClear(self, kernels["shade"], frame, scene, owned, tiled)   # enqueued by run()
@@ -330,7 +356,11 @@ class Renderer:
             raise
         if not owned:
             events.append(("shade", shade(self, kernels["shade"], frame, scene)))
-        images, read_events = read_outputs(queue, images, outputs_g)
+        if resolving:
+            k0, weights = filters.weights(filter_name, radius, n)
+            events.append(("resolve", Resolve(self, kernels["shade"], frame, pixels_g, n, width, height, k0,
+                                              weights).enqueue()))
+        images, read_events = read_outputs(queue, images, pixels_g)
         collect_counts(sub)
         total_ms = host_ms + 1e3 * (time.perf_counter() - t0)
         self.release(KEEP_BUFFER_BYTES)
@@ -352,7 +382,8 @@ class Renderer:
             budget_bytes=sub.bytes_budget, covered_pixels=sub.covered,
             samples_written=sub.samples_written, samples_rejected=sub.samples_rejected,
             samples_occluded=sub.samples_occluded, leaf_sorts=sub.leaf_sorts,
-            error_bound_px=devmod.error_bound(options), max_error_px=sub.max_error_samples)
+            error_bound_px=devmod.error_bound(options), max_error_px=sub.max_error_samples,
+            samples=n, filter=filter_name, filter_radius=radius)
         c = sub.counts
         if c["depth_limit"] + c["precision_limit"] + c["eye_discards"]:
             warnings.warn(f"subpatches whose bounds still held several samples were discarded, so the image "

@@ -1,8 +1,11 @@
-/* The frame stage (thesis chapter 5's frame buffer): clear_frame, on the CPUs' path (write_tiles
-   shades the samples it wins at once), before the leaves are written: the z-buffer's written mask
-   reset (zbuffer.h: ZBUF_MASK) and the background in every output. The resolve of many samples
-   into pixels comes here with anti-aliasing; at one sample per pixel the writes are the resolve.
-   In: the background colour. Out: the mask, the output planes. Built with shade.cl as one program.
+/* The frame stage (thesis chapters 5 and 7): clear_frame, on the CPUs' path (write_tiles shades
+   the samples it wins at once), before the leaves are written: the z-buffer's written mask reset
+   (zbuffer.h: ZBUF_MASK) and the background in every sample's output; and resolve, where a pixel
+   has many samples (n x n), after every path: the samples' colour and coverage filtered into
+   pixels, depth, normal and (u, v) from the pixel's nearest own sample. At one sample per pixel
+   with the box filter the samples are the pixels and resolve does not run.
+   In: the background colour; the sample planes. Out: the mask, the output planes. Built with
+   shade.cl as one program.
 
    Compile-time constants: SORT_TILE, AOV_NORMAL, AOV_UV, NONTEMPORAL_STORES, TARGET_ARCH (see zbuffer.h, shading.h,
    target.h). */
@@ -45,6 +48,63 @@ __kernel void clear_frame(
     barrier(CLK_GLOBAL_MEM_FENCE);
     if (get_local_id(0) == 0 && get_local_id(1) == 0)
         __builtin_ia32_sfence();
+#endif
+}
+
+/* Pixel (x, y) of a frame of n x n samples per pixel (samples: OUTPUT_ARGS' planes at n width x n
+   height, as the leaf writes and shade leave them): colour and alpha the mean of the samples its
+   filter reaches inside the image, weighted by weights[kx] weights[ky] for the sample at
+   (n x + k0 + kx, n y + k0 + ky) and normalised by those weights' sum (host/filters.py: weights,
+   resolve, its NumPy twin); depth the least among its own n x n samples, normal and (piece, u, v)
+   that sample's (the first in row order at equal depth); +inf, 0 and (-1, 0, 0) where none is hit.
+   Depth never blends. */
+__kernel void resolve(
+    __global const float* s_color, __global const float* s_alpha, __global const float* s_depth,
+#if AOV_NORMAL
+    __global const float* s_normal,
+#endif
+#if AOV_UV
+    __global const float* s_patch_uv,
+#endif
+    __global const float* weights, int k0, int taps,  /* the filter's weights at offsets k0 .. k0 + taps - 1 */
+    uint n, uint width, uint height,                  /* samples per axis; the image in pixels */
+    OUTPUT_ARGS)                                      /* out: the pixels */
+{
+    uint x = get_global_id(0), y = get_global_id(1);
+    if (x >= width || y >= height) return;
+    const frame_outputs o = OUTPUTS_FROM_ARGS;
+    int sw = (int)(n * width), sh = (int)(n * height);
+    float3 c = (float3)(0.0f);
+    float a = 0.0f, wsum = 0.0f;
+    for (int ky = 0; ky < taps; ++ky) {
+        int sy = (int)(n * y) + k0 + ky;
+        if (sy < 0 || sy >= sh) continue;
+        float wy = weights[ky];
+        for (int kx = 0; kx < taps; ++kx) {
+            int sx = (int)(n * x) + k0 + kx;
+            if (sx < 0 || sx >= sw) continue;
+            float w = wy * weights[kx];
+            uint s = (uint)(sy * sw + sx);
+            c += w * vload3(s, s_color);
+            a += w * s_alpha[s];
+            wsum += w;
+        }
+    }
+    uint p = y * width + x, best = 0u;
+    float z = INFINITY;
+    for (uint b = 0u; b < n; ++b)
+        for (uint i = 0u; i < n; ++i) {
+            uint s = (n * y + b) * (uint)sw + n * x + i;
+            if (s_depth[s] < z) { z = s_depth[s]; best = s; }
+        }
+    vstore3(c / wsum, p, o.color);
+    o.alpha[p] = a / wsum;
+    o.depth[p] = z;
+#if AOV_NORMAL
+    vstore3(z < INFINITY ? vload3(best, s_normal) : (float3)(0.0f), p, o.normal);
+#endif
+#if AOV_UV
+    vstore3(z < INFINITY ? vload3(best, s_patch_uv) : (float3)(-1.0f, 0.0f, 0.0f), p, o.patch_uv);
 #endif
 }
 

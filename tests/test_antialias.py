@@ -1,0 +1,173 @@
+"""Many samples per pixel (thesis chapter 7): the resolve stage against analytic coverage, against
+its NumPy twin (host/filters.py: resolve) and against the same samples rendered as pixels; the
+outputs' conventions (depth, normal and (u, v) from the pixel's nearest own sample, exactly).
+
+- A straight edge of a flat patch at several angles: alpha (box filter) equals the exact area of
+  each pixel square the patch covers within 1/n for n x n grid samples (each of the n sample
+  columns a straight edge crosses miscounts its strip by less than one sample).
+- A constant image stays constant under every filter, at every pixel up to the image's edges
+  (weights normalised per pixel), and a filter's weights reach the pixel's own samples.
+- n x n samples of a W x H frame are the samples of the 1-sample frame of nW x nH: the resolved
+  colour and alpha are filters.resolve of those within float32 rounding (Mitchell's negative lobes
+  included), depth the least of each pixel's own n x n, normal and (u, v) that sample's, bit for
+  bit, on both leaf-writing paths.
+- One sample with the box filter runs no resolve: the frame before it, bit for bit.
+"""
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+import patchcl
+from patchcl import filters
+from conftest import TEAPOT, flat_patch, make_scene
+
+
+def _raster_quad(corners, depth=5.0, size=64):
+    """A flat patch at `depth` whose image is the quadrilateral of raster corners c00, c30, c03, c33
+    (camera at the origin looking down -Z, fov_y 90: f = size / 2)."""
+    f = size / 2.0
+    world = [((x - size / 2.0) * depth / f, (size / 2.0 - y) * depth / f, -depth) for x, y in corners]
+    return flat_patch(world)
+
+
+def _clip_area(poly, x0, y0):
+    """Area of a convex polygon [(x, y)] inside the unit square at (x0, y0) (Sutherland-Hodgman)."""
+    def clip(pts, inside, cut):
+        out = []
+        for k in range(len(pts)):
+            a, b = pts[k - 1], pts[k]
+            if inside(b):
+                if not inside(a):
+                    out.append(cut(a, b))
+                out.append(b)
+            elif inside(a):
+                out.append(cut(a, b))
+        return out
+
+    def at_x(x):
+        return lambda a, b: (x, a[1] + (b[1] - a[1]) * (x - a[0]) / (b[0] - a[0]))
+
+    def at_y(y):
+        return lambda a, b: (a[0] + (b[0] - a[0]) * (y - a[1]) / (b[1] - a[1]), y)
+    pts = list(poly)
+    for inside, cut in ((lambda p: p[0] >= x0, at_x(x0)), (lambda p: p[0] <= x0 + 1, at_x(x0 + 1)),
+                        (lambda p: p[1] >= y0, at_y(y0)), (lambda p: p[1] <= y0 + 1, at_y(y0 + 1))):
+        pts = clip(pts, inside, cut)
+        if not pts:
+            return 0.0
+    return 0.5 * abs(sum(pts[k - 1][0] * pts[k][1] - pts[k][0] * pts[k - 1][1] for k in range(len(pts))))
+
+
+@pytest.mark.parametrize("angle", [3.0, 17.0, 45.0, 71.0])
+@pytest.mark.parametrize("n", [2, 4])
+def test_straight_edge_alpha_is_the_exact_area_within_one_over_n(angle, n):
+    size = 32
+    t = np.tan(np.radians(angle))
+    # the patch: everything left of a line through (16.3, 16.1) at `angle` from the vertical
+    top, bottom = (16.3 - 16.1 * t, 0.0), (16.3 + (size - 16.1) * t, float(size))
+    c00, c03 = (-40.0, -1.0), (-40.0, size + 1.0)
+    ext = lambda p, q: (p[0] + (q[0] - p[0]) * (-1 - p[1]) / (q[1] - p[1]), -1.0)   # the line at y = -1
+    ext2 = lambda p, q: (p[0] + (q[0] - p[0]) * (size + 1 - p[1]) / (q[1] - p[1]), size + 1.0)
+    c30, c33 = ext(top, bottom), ext2(top, bottom)
+    quad = [c00, c30, c03, c33]
+    scene = make_scene([_raster_quad(quad, size=size)], width=size, height=size)
+    r = patchcl.render(scene, patchcl.RenderOptions(samples=n))
+    poly = [c00, c30, c33, c03]
+    area = np.array([[_clip_area(poly, i, j) for i in range(size)] for j in range(size)])
+    edge = (area > 0) & (area < 1)
+    assert edge.sum() >= size - 2
+    assert np.abs(r.alpha - area).max() <= 1.0 / n + 1e-6, np.abs(r.alpha - area).max()
+    assert (r.alpha[area == 1] == 1).all() and (r.alpha[area == 0] == 0).all()
+
+
+@pytest.mark.parametrize("name", filters.FILTERS)
+def test_a_constant_image_stays_constant_under_every_filter(name):
+    """A patch wider than the view, lit by ambient light only: every sample has one colour; every
+    pixel, up to the image's corners, keeps it (and alpha 1), at 2 and 3 samples per axis."""
+    big = _raster_quad([(-50, -50), (90, -50), (-50, 90), (90, 90)], size=40)
+    scene = make_scene([big], width=40, height=24, lights=[{"type": "ambient", "intensity": 0.5}])
+    want = np.float32(0.5) * np.array([0.5, 0.6, 0.7], np.float32)
+    for n in (2, 3):
+        r = patchcl.render(scene, patchcl.RenderOptions(samples=n, filter=name))
+        np.testing.assert_allclose(r.color, np.broadcast_to(want, r.color.shape), rtol=2e-6)
+        np.testing.assert_allclose(r.alpha, 1.0, rtol=2e-6)
+    empty = patchcl.scene_from_dict({"image": {"width": 20, "height": 12, "background": [0.2, 0.4, 0.8]},
+                                     "camera": {"eye": [0, -5, 0], "look_at": [0, 0, 0]}, "objects": []})
+    r = patchcl.render(empty, patchcl.RenderOptions(samples=2, filter=name))
+    np.testing.assert_allclose(r.color, np.broadcast_to(np.float32([0.2, 0.4, 0.8]), r.color.shape), rtol=2e-6)
+    assert (r.alpha == 0).all() and np.isinf(r.z).all()
+
+
+@pytest.mark.parametrize("name", filters.FILTERS)
+def test_filter_weights_reach_the_own_samples(name):
+    """The weights of each filter at its default radius: those of a pixel's own samples (k in 0..n-1)
+    are positive, and the table is symmetric about the pixel's centre."""
+    for n in (1, 2, 4):
+        k0, w = filters.weights(name, filters.DEFAULT_RADIUS[name], n)
+        own = w[-k0:-k0 + n]
+        assert (own > 0).all()
+        np.testing.assert_allclose(w, w[::-1], atol=1e-12)
+        assert k0 + len(w) - 1 == -k0 + n - 1
+
+
+@pytest.mark.parametrize("leaf_writes", ["owned", "atomic"])
+def test_samples_resolve_as_the_numpy_twin_of_the_same_samples_as_pixels(teapot, leaf_writes):
+    w = h = 48
+    for n, name in ((2, "mitchell"), (3, "gaussian"), (2, "box")):
+        aa = patchcl.render(teapot, patchcl.RenderOptions(width=w, height=h, samples=n, filter=name,
+                                                          aovs=("normal", "uv"), leaf_writes=leaf_writes))
+        big = patchcl.render(teapot, patchcl.RenderOptions(width=n * w, height=n * h, aovs=("normal", "uv"),
+                                                           leaf_writes=leaf_writes))
+        k0, wts = filters.weights(name, filters.DEFAULT_RADIUS[name], n)
+        np.testing.assert_allclose(aa.color, filters.resolve(big.color, n, k0, wts), atol=2e-6)
+        np.testing.assert_allclose(aa.alpha, filters.resolve(big.alpha, n, k0, wts), atol=2e-6)
+        if name == "mitchell":
+            assert aa.color.min() < 0 or aa.alpha.max() > 1 or aa.alpha.min() < 0   # the negative lobes stay
+        blocks = big.z.reshape(h, n, w, n).transpose(0, 2, 1, 3).reshape(h, w, n * n)
+        assert np.array_equal(aa.z, blocks.min(-1))
+        first = np.argmin(blocks, -1)            # the first in row order at equal depth
+        jj, ii = np.divmod(first, n)
+        rows = n * np.arange(h)[:, None] + jj
+        cols = n * np.arange(w)[None, :] + ii
+        hit = np.isfinite(aa.z)
+        assert np.array_equal(aa.normal[hit], big.normal[rows, cols][hit])
+        assert np.array_equal(aa.patch[hit], big.patch[rows, cols][hit])
+        assert np.array_equal(aa.uv[hit], big.uv[rows, cols][hit])
+        assert (aa.patch[~hit] == -1).all() and (aa.normal[~hit] == 0).all()
+        assert aa.stats.launches.get("resolve") == 1 and aa.stats.samples == n
+
+
+def test_one_sample_box_runs_no_resolve_and_keeps_the_frame(teapot):
+    plain = patchcl.render(teapot, patchcl.RenderOptions(width=64, height=64, aovs=("normal", "uv")))
+    one = patchcl.render(teapot, patchcl.RenderOptions(width=64, height=64, aovs=("normal", "uv"), samples=1,
+                                                       filter="box", filter_width=1.0))
+    assert "resolve" not in one.stats.launches
+    for name in ("color", "alpha", "z", "normal", "patch", "uv"):
+        assert getattr(plain, name).tobytes() == getattr(one, name).tobytes(), name
+    wide = patchcl.render(teapot, patchcl.RenderOptions(width=64, height=64, filter="gaussian"))
+    assert wide.stats.launches.get("resolve") == 1   # one sample, a wider filter: resolved
+
+
+def test_scene_keys_and_cli_flags(tmp_path):
+    data = json.loads(TEAPOT.read_text())
+    data["image"].update({"width": 40, "height": 30, "samples": 2, "filter": "triangle", "filter_width": 3})
+    path = tmp_path / "aa.json"
+    path.write_text(json.dumps(data).replace('"teapot.bpt"', json.dumps(str(TEAPOT.parent / "teapot.bpt"))))
+    scene = patchcl.load_scene(path)
+    r = patchcl.render(scene)
+    assert (r.stats.samples, r.stats.filter, r.stats.filter_radius) == (2, "triangle", 1.5)
+    assert patchcl.render(scene, patchcl.RenderOptions(samples=1, filter="box", filter_width=1)).stats.samples == 1
+    out = tmp_path / "aa.exr"
+    p = subprocess.run([sys.executable, "-m", "patchcl", "render", str(path), "-o", str(out), "--samples", "3",
+                        "--filter", "lanczos", "--stats", "-q"], capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr
+    assert "3x3 samples a pixel, lanczos filter 8 px wide" in p.stdout
+    for flags, message in ((["--samples", "0"], "samples: expected an integer in 1..16"),
+                           (["--filter-width", "-1"], "filter_width: expected a number of pixels"),
+                           (["--filter", "sinc"], "invalid choice")):
+        p = subprocess.run([sys.executable, "-m", "patchcl", "render", str(path), "-o", str(out), *flags],
+                           capture_output=True, text=True)
+        assert p.returncode == 2 and message in p.stderr and "Traceback" not in p.stderr, (flags, p.stderr)
