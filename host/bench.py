@@ -90,6 +90,10 @@ def add_arguments(parser):
     parser.add_argument("--json-out", metavar="FILE", help="also write the JSON object to FILE")
     parser.add_argument("--latency", action=argparse.BooleanOptionalAction, default=True,
                         help="measure first-render latency in fresh processes, cold and cached (default: on)")
+    parser.add_argument("--samples", type=_levels, default=None, metavar="LIST",
+                        help="samples per pixel along each axis, comma-separated (1,2,4: 1, 4 and 16 a pixel); "
+                             "the renders of each size are interleaved and the report gives each one's ratio to "
+                             "the first (default: the scene's)")
     parser.add_argument("--specialise-compare", action="store_true",
                         help="also render with specialise off (every kernel feature compiled in), "
                              "interleaved, and report the ratio of median times")
@@ -208,8 +212,10 @@ def bench_device(scene, spec, args, base):
     row = {"spec": spec, "device": devmod.describe(dev), "sizes": []}
     results = {}
     for (w, h) in args.sizes:
-        primary = dataclasses.replace(base, width=w, height=h, device=spec)
-        variants = [("primary", primary)]
+        samples = args.samples or [None]
+        primary = dataclasses.replace(base, width=w, height=h, device=spec, samples=samples[0])
+        variants = [("primary", primary)] + [(f"samples {n}", dataclasses.replace(primary, samples=n))
+                                             for n in samples[1:]]
         if args.specialise_compare:
             primary.specialise = True
             variants.append(("generic", dataclasses.replace(primary, specialise=False)))
@@ -227,6 +233,11 @@ def bench_device(scene, spec, args, base):
                     results[(w, h)] = r
         entry = summarise(stats["primary"])
         entry["specialise"] = primary.specialise
+        entry["samples"] = stats["primary"][-1].samples
+        entry["samples_compare"] = [
+            {"samples": n, "total_ms_median": summarise(stats[f"samples {n}"])["total_ms"]["median"],
+             "ratio_median": summarise(stats[f"samples {n}"])["total_ms"]["median"] / entry["total_ms"]["median"]}
+            for n in samples[1:]]
         if args.specialise_compare:
             g = summarise(stats["generic"])
             entry["generic"] = {"total_ms": g["total_ms"], "stages": g["stages"],
@@ -594,6 +605,13 @@ def markdown(report):
         for s in d["sizes"]:
             L.append(f"subpatches per level at {s['width']}x{s['height']}: "
                      + " ".join(str(n) for n in s["items_per_level"]))
+        if any(s.get("samples_compare") for s in d["sizes"]):
+            L += ["", "samples per pixel, interleaved with the first:", "",
+                  "| size | samples a pixel | ms median | x the first |", "|---" * 4 + "|"]
+            for s in d["sizes"]:
+                L.append(f"| {s['width']}x{s['height']} | {s['samples'] ** 2} | {s['total_ms']['median']:.1f} | 1.00 |")
+                for c in s["samples_compare"]:
+                    L.append(f"| | {c['samples'] ** 2} | {c['total_ms_median']:.1f} | {c['ratio_median']:.2f} |")
         if any("generic" in s for s in d["sizes"]):
             L += ["", "specialised kernels against every feature compiled in (specialise off), interleaved:", "",
                   "| size | specialised ms median | generic ms median | generic / specialised | "

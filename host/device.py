@@ -292,13 +292,14 @@ class KernelArgs:
 _arg_names = {}   # cl.Kernel -> {parameter name: index}
 
 
-def kernel_defines(scene, options, atomic64, cpu=False, relaxed=False, arch=None, x86=False):
+def kernel_defines(scene, options, atomic64, cpu=False, relaxed=False, arch=None, x86=False, samples=1):
     """The one dict of -D defines that specialises the kernels to a scene and its options.
     With options.specialise off every feature is compiled in: light counts become kernel arguments
     (N_DISTANT = N_POINT = -1), specular and both AOVs on (their buffers are then written too).
     cpu: the device is a CPU (owned_tiles); relaxed: it has relaxed atomic loads
     (has_relaxed_loads); arch: the CPU the kernels are compiled for (target_arch), or None; x86:
-    PoCL on x86-64 (device_traits)."""
+    PoCL on x86-64 (device_traits); samples: per axis, n x n a pixel (the leaf test's bound and the
+    tiles in samples follow it: leaf_size_samples, sort_tile)."""
     kinds = [light.kind for light in scene.lights]
     n_lit = kinds.count("distant") + kinds.count("point")
     used = set(np.asarray(scene.patch_material).tolist())
@@ -309,9 +310,9 @@ def kernel_defines(scene, options, atomic64, cpu=False, relaxed=False, arch=None
         "MAX_LEVEL": options.max_level,
         "MAX_EYE_SPLITS": options.max_eye_splits,
         "STALL_LEVEL": STALL_LEVEL,
-        "LEAF_SIZE": float(options.leaf_size),
+        "LEAF_SIZE": leaf_size_samples(options.leaf_size, samples),
         "LEAF_CATMULL": bool(np.float32(options.leaf_size) >= 1.0),
-        "LEAF_SAMPLES": leaf_samples(options.leaf_size),
+        "LEAF_SAMPLES": leaf_samples(leaf_size_samples(options.leaf_size, samples)),
         "REFINE": bool(options.refine),
         "REFINE_TOL": REFINE_TOL,
         "REFINE_ITERATIONS": REFINE_ITERATIONS,
@@ -322,7 +323,7 @@ def kernel_defines(scene, options, atomic64, cpu=False, relaxed=False, arch=None
         "FOLD_STARTS_T": FOLD_STARTS[1],
         "SUBDIVISION": SUBDIVISION_FORMS.index(options.subdivision),
         "OWNED_TILES": owned,
-        "SORT_TILE": SORT_TILE,
+        "SORT_TILE": sort_tile(leaf_size_samples(options.leaf_size, samples)),
         "ZBUF_ATOMIC64": bool(atomic64),
         "ZBUF_RELAXED_LOAD": bool(relaxed) and not owned,  # write_tiles reads its tiles plainly
         "TARGET_ARCH": arch,
@@ -360,7 +361,24 @@ def specular_power(materials):
     return int(e) if e == int(e) and 1 <= e <= MAX_SPECULAR_POWER else 0
 
 
-def error_bound(options):
+MAX_LEAF_SIDE = 64  # samples: with many samples a pixel, the most a leaf's bound spans (box indices are 8 bits)
+
+
+def leaf_size_samples(leaf_size, n):
+    """The leaf test's bound in samples at n x n samples a pixel: leaf_size pixels, so that the
+    subdivision of many samples is the one of one sample (each leaf writes more samples), at most
+    MAX_LEAF_SIDE samples."""
+    return float(leaf_size) if n == 1 else min(float(leaf_size) * n, float(MAX_LEAF_SIDE))
+
+
+def sort_tile(t):
+    """The side of the tiles the leaf list is sorted by for leaf bounds of t samples: SORT_TILE, or
+    the multiple of 32 (zbuffer.h: ZBUF_MASK) that holds a leaf's box (floor(t) + 1 samples)."""
+    side = int(np.float32(t)) + 1
+    return SORT_TILE if side <= SORT_TILE else -(-side // 32) * 32
+
+
+def error_bound(options, n=1):
     """The largest screen distance, in samples, between a written sample and the projection of the
     surface point recorded for it that the settings allow (for leaves wholly in front of the near
     plane). With refine: Newton's acceptance tolerance on the float32 residual (the float64 distance
@@ -369,8 +387,8 @@ def error_bound(options):
     leaf_size >= 1) is less than 2 samples wide."""
     if options.refine:
         return REFINE_TOL
-    t = float(options.leaf_size)
-    return 2.0**0.5 * (max(t, 2.0) if t >= 1.0 else t)
+    t = leaf_size_samples(options.leaf_size, n)
+    return 2.0**0.5 * (max(t, 2.0) if options.leaf_size >= 1.0 else t)
 
 
 def leaf_samples(leaf_size):

@@ -22,7 +22,7 @@ def _opt(default, doc, **extra):
 
 @dataclass
 class RenderOptions:
-    # bench=False: a flag `patchcl bench` sets itself (sizes, devices) or has no use for
+    # bench=False: a flag `patchcl bench` sets itself (sizes, devices, samples) or has no use for
     width: int | None = _opt(None, "image width in pixels (default: the scene's image.width)", type=int, bench=False)
     height: int | None = _opt(None, "image height in pixels (default: the scene's image.height)", type=int,
                               bench=False)
@@ -31,7 +31,8 @@ class RenderOptions:
                                     "default: PYOPENCL_CTX if set, else PoCL's CPU device", type=str, bench=False)
     aovs: tuple = _opt((), "extra outputs, comma-separated: normal (N.x N.y N.z), uv (patch u v)")
     samples: int | None = _opt(None, f"samples per pixel along each axis, 1..{MAX_SAMPLES} (n x n a pixel, at "
-                                     "i + (a + 0.5)/n; default: the scene's image.samples, else 1)", type=int)
+                                     "i + (a + 0.5)/n; default: the scene's image.samples, else 1)", type=int,
+                                bench=False)
     filter: str | None = _opt(None, "the reconstruction filter of many samples: " + ", ".join(FILTERS)
                                     + " (default: the scene's image.filter, else box)", type=str, choices=FILTERS)
     filter_width: float | None = _opt(None, "the filter's width in pixels (default: the scene's "

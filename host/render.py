@@ -208,14 +208,15 @@ def check_frame(scene, options, dev, extra_bytes=0, output=None):
     what = f"a {width}x{height} image" + (f" of {n}x{n} samples a pixel" if n > 1 else "")
     if n > 1:
         size_key += ", samples" + ("" if options.samples else f" ({_at(scene, 'image.samples')})")
-    frame, largest = memory.frame_bytes(width, height, len(aovs), owned, devmod.SORT_TILE, n, resolving)
+    tile = devmod.sort_tile(devmod.leaf_size_samples(options.leaf_size, n))
+    frame, largest = memory.frame_bytes(width, height, len(aovs), owned, tile, n, resolving)
     limit = min(dev.global_mem_size * MAX_FRAME_BYTES_FRACTION, dev.max_mem_alloc_size * 4)
     if (frame > limit or largest > dev.max_mem_alloc_size
-            or memory.tiled_samples(n * width, n * height, devmod.SORT_TILE) >= 2**32):
+            or memory.tiled_samples(n * width, n * height, tile) >= 2**32):
         raise RenderError(f"{size_key}: {what} needs {frame / 2**30:.2f} GiB of frame buffers; "
                           f"{devmod.describe(dev)} allows {limit / 2**30:.2f} GiB")
     needed = memory.render_bytes(width, height, len(scene.patches), aovs, worklist_bytes(options, dev),
-                                 host_unified(dev), owned, devmod.SORT_TILE, n, resolving)
+                                 host_unified(dev), owned, tile, n, resolving)
     memory.check(needed + extra_bytes, f"{size_key}: a {width}x{height} render" + (f" of {n}x{n} samples a pixel" if n > 1 else "")
                  + (f" to {output}" if output else ""))
 
@@ -303,7 +304,7 @@ class Renderer:
         host_ms = 1e3 * (time.perf_counter() - t0)
         t_build, built = time.perf_counter(), len(devmod._built)
         ctx, queue = self.context, self.queue
-        defines = devmod.kernel_defines(scene, options, atomic64, **self.traits)
+        defines = devmod.kernel_defines(scene, options, atomic64, **self.traits, samples=n)
         kernels = {name: self.kernels(name, defines) for name in ("subdivide", "commit", "shade")}
         limit = devmod.kernel_work_group_limit(kernels["subdivide"].bound_split, dev)
         if options.work_group_size > limit:
@@ -382,7 +383,7 @@ class Renderer:
             budget_bytes=sub.bytes_budget, covered_pixels=sub.covered,
             samples_written=sub.samples_written, samples_rejected=sub.samples_rejected,
             samples_occluded=sub.samples_occluded, leaf_sorts=sub.leaf_sorts,
-            error_bound_px=devmod.error_bound(options), max_error_px=sub.max_error_samples,
+            error_bound_px=devmod.error_bound(options, n), max_error_px=sub.max_error_samples,
             samples=n, filter=filter_name, filter_radius=radius)
         c = sub.counts
         if c["depth_limit"] + c["precision_limit"] + c["eye_discards"]:

@@ -19,7 +19,7 @@ import pyopencl as cl
 from .bound_split import (LEAF_BYTES, LEAF_LIST_CHUNKS, POOL_MEMORY_FRACTION, BoundSplit, chunk_item_bytes,
                           schedule, schedule_depth, worklist_bytes)
 from .commit import Commit
-from .device import leaf_samples, release
+from .device import release
 from .leaf_sort import LeafList, LeafSort
 from .records import EXTRA_STATS, STAT_NAMES, WORK_ITEM, root_items, root_level
 from .write_leaves import WriteLeaves, WriteTiles
@@ -70,7 +70,7 @@ class Subdivision:
         dev = renderer.device
         self.options, self.frame, self.queue = options, frame, renderer.queue
         n_patches, owned = frame.n_pieces, defines["OWNED_TILES"]
-        slots_per_item = 0 if owned else leaf_samples(options.leaf_size)
+        slots_per_item = 0 if owned else defines["LEAF_SAMPLES"]
         self.stats = stats = SubdivisionStats(bytes_budget=worklist_bytes(options, dev))
         capped = stats.bytes_budget < int(options.budget_mib * 2**20)
         stats.root_level = root_level(n_patches, options.max_level, frame.width * frame.height)

@@ -7,7 +7,8 @@ outputs' conventions (depth, normal and (u, v) from the pixel's nearest own samp
   columns a straight edge crosses miscounts its strip by less than one sample).
 - A constant image stays constant under every filter, at every pixel up to the image's edges
   (weights normalised per pixel), and a filter's weights reach the pixel's own samples.
-- n x n samples of a W x H frame are the samples of the 1-sample frame of nW x nH: the resolved
+- n x n samples of a W x H frame with leaves of t pixels are the samples of the 1-sample frame of
+  nW x nH with leaves of n t samples: the resolved
   colour and alpha are filters.resolve of those within float32 rounding (Mitchell's negative lobes
   included), depth the least of each pixel's own n x n, normal and (u, v) that sample's, bit for
   bit, on both leaf-writing paths.
@@ -116,11 +117,13 @@ def test_filter_weights_reach_the_own_samples(name):
 @pytest.mark.parametrize("leaf_writes", ["owned", "atomic"])
 def test_samples_resolve_as_the_numpy_twin_of_the_same_samples_as_pixels(teapot, leaf_writes):
     w = h = 48
-    for n, name in ((2, "mitchell"), (3, "gaussian"), (2, "box")):
-        aa = patchcl.render(teapot, patchcl.RenderOptions(width=w, height=h, samples=n, filter=name,
+    for n, name, leaf in ((2, "mitchell", 8.0), (3, "gaussian", 4.0), (2, "box", 8.0)):
+        # the leaf test's bound is leaf_size pixels, n leaf_size samples: the same as the big frame's
+        aa = patchcl.render(teapot, patchcl.RenderOptions(width=w, height=h, samples=n, filter=name, leaf_size=leaf,
                                                           aovs=("normal", "uv"), leaf_writes=leaf_writes))
         big = patchcl.render(teapot, patchcl.RenderOptions(width=n * w, height=n * h, aovs=("normal", "uv"),
-                                                           leaf_writes=leaf_writes))
+                                                           leaf_size=n * leaf, leaf_writes=leaf_writes))
+        assert aa.stats.defines["LEAF_SIZE"] == big.stats.defines["LEAF_SIZE"]
         k0, wts = filters.weights(name, filters.DEFAULT_RADIUS[name], n)
         np.testing.assert_allclose(aa.color, filters.resolve(big.color, n, k0, wts), atol=2e-6)
         np.testing.assert_allclose(aa.alpha, filters.resolve(big.alpha, n, k0, wts), atol=2e-6)

@@ -11,6 +11,15 @@ measured against the truth (patchcl.metrics). Writes OUT.csv, OUT.md (one table 
 OUT.png (log-log error against time, one panel per metric, the Pareto front of each scene drawn
 as a line: the settings no other setting beats in both time and that error). Times are from one
 run of this script on one machine; compare them only with each other.
+
+    python tools/error_vs_time.py --samples 1,2,4,8 --size 96 --out /tmp/aa    # anti-aliasing
+
+With --samples, the sweep is the samples per pixel along each axis instead (box filter, default
+leaf size and refinement): the truth is cast at 16 x 16 samples a pixel and box-filtered into
+pixels (each pixel's colour the mean of its samples' shaded colours, its coverage the fraction of
+them that hit), and each setting gets the RMSE of colour and of alpha over every pixel, and of
+alpha over the edge pixels (truth coverage strictly between 0 and 1). Writes OUT_aa.csv, OUT_aa.md
+and OUT_aa.png.
 """
 import argparse
 import csv
@@ -83,6 +92,82 @@ def sweep(scene_path, size, runs, leaf_sizes, device, log):
     return rows
 
 
+TRUTH_SAMPLES = 16  # per axis, the anti-aliasing truth's
+
+
+def sweep_samples(scene_path, size, runs, samples, device, log):
+    """Rows of the anti-aliasing sweep of one scene (the module's docstring)."""
+    import numpy as np
+    scene = patchcl.load_scene(scene_path)
+    name = Path(scene_path).stem
+    m = TRUTH_SAMPLES
+    log(f"{name}: casting the truth at {size}x{size}, {m}x{m} samples a pixel ...")
+    t = truth.cast(scene, size, size, samples_per_axis=m)
+    log(f"{name}: truth took {t.seconds:.1f} s")
+    block = lambda a: a.reshape(size, m, size, m, *a.shape[2:]).mean(axis=(1, 3))
+    t_color, t_alpha = block(t.color), block(t.hit.astype(np.float64))
+    edge = (t_alpha > 0) & (t_alpha < 1)
+    rows = []
+    for n in samples:
+        options = patchcl.RenderOptions(width=size, height=size, samples=n, filter="box", device=device)
+        result = patchcl.render(scene, options)          # warm-up (kernel builds)
+        times = []
+        for _ in range(runs):
+            result = patchcl.render(scene, options)
+            times.append(result.stats.total_ms)
+        d_alpha = result.alpha.astype(np.float64) - t_alpha
+        rows.append({"scene": name, "size": size, "samples": n, "median_ms": statistics.median(times),
+                     "min_ms": min(times), "color_rmse": float(np.sqrt(((result.color - t_color) ** 2).mean())),
+                     "alpha_rmse": float(np.sqrt((d_alpha ** 2).mean())),
+                     "edge_alpha_rmse": float(np.sqrt((d_alpha[edge] ** 2).mean())) if edge.any() else 0.0,
+                     "edge_alpha_max": float(np.abs(d_alpha[edge]).max()) if edge.any() else 0.0,
+                     "edge_pixels": int(edge.sum())})
+        r = rows[-1]
+        log(f"  {n}x{n} samples  {r['median_ms']:8.1f} ms  colour RMSE {r['color_rmse']:.2e}  alpha RMSE "
+            f"{r['alpha_rmse']:.2e}  edge alpha RMSE {r['edge_alpha_rmse']:.2e}")
+    return rows
+
+
+def markdown_samples(rows):
+    cols = [("samples", "samples/axis"), ("median_ms", "ms (median)"), ("color_rmse", "colour RMSE"),
+            ("alpha_rmse", "alpha RMSE"), ("edge_alpha_rmse", "edge alpha RMSE"), ("edge_alpha_max", "edge alpha max")]
+    out = []
+    for scene in dict.fromkeys(r["scene"] for r in rows):
+        rs = [r for r in rows if r["scene"] == scene]
+        out += [f"### {scene}, {rs[0]['size']}x{rs[0]['size']}, against {TRUTH_SAMPLES}x{TRUTH_SAMPLES} box-filtered "
+                f"truth ({rs[0]['edge_pixels']} edge pixels)", "",
+                "| " + " | ".join(h for _, h in cols) + " |", "|" + "---|" * len(cols)]
+        for r in rs:
+            out.append("| " + " | ".join(_fmt(r[k]) for k, _ in cols) + " |")
+        out.append("")
+    return "\n".join(out)
+
+
+def plot_samples(rows, path):
+    try:
+        import matplotlib
+    except ImportError:
+        return False
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    keys = [("color_rmse", "colour RMSE"), ("alpha_rmse", "alpha RMSE"), ("edge_alpha_rmse", "edge alpha RMSE")]
+    fig, axes = plt.subplots(1, len(keys), figsize=(5 * len(keys), 4.2))
+    for ax, (key, label) in zip(axes, keys):
+        for k, scene in enumerate(dict.fromkeys(r["scene"] for r in rows)):
+            rs = [r for r in rows if r["scene"] == scene]
+            ax.plot([r["median_ms"] for r in rs], [max(r[key], 1e-9) for r in rs], "o-", color=f"C{k}", label=scene)
+            for r in rs:
+                ax.annotate(f"{r['samples']}x{r['samples']}", (r["median_ms"], max(r[key], 1e-9)), fontsize=6,
+                            xytext=(2, 2), textcoords="offset points")
+        ax.set_xscale("log"); ax.set_yscale("log")
+        ax.set_xlabel("median render time (ms)"); ax.set_ylabel(label)
+        ax.grid(True, which="both", lw=0.3)
+    axes[0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    return True
+
+
 def _fmt(v):
     if isinstance(v, float):
         return f"{v:.3g}"
@@ -143,6 +228,9 @@ def main(argv=None):
     ap.add_argument("--runs", type=int, default=5, help="timed renders per setting after one warm-up (default 5)")
     ap.add_argument("--leaf-sizes", default=",".join(f"{t:g}" for t in LEAF_SIZES),
                     help="comma-separated leaf sizes t in samples (default %(default)s)")
+    ap.add_argument("--samples", default=None, metavar="LIST",
+                    help="sweep samples per pixel along each axis instead, comma-separated (e.g. 1,2,4,8), "
+                         f"against a {TRUTH_SAMPLES}x{TRUTH_SAMPLES} box-filtered truth")
     ap.add_argument("--device", default=None, help="OpenCL device, as patchcl render --device")
     ap.add_argument("--out", default="error_vs_time", help="output prefix: OUT.csv, OUT.md, OUT.png")
     ap.add_argument("-q", "--quiet", action="store_true", help="no progress lines")
@@ -154,6 +242,26 @@ def main(argv=None):
     except ValueError:
         ap.error(f"--leaf-sizes {args.leaf_sizes!r}: expected numbers separated by commas")
     log = (lambda msg: None) if args.quiet else (lambda msg: print(msg, file=sys.stderr, flush=True))
+    if args.samples:
+        try:
+            samples = [int(x) for x in args.samples.split(",") if x.strip()]
+        except ValueError:
+            ap.error(f"--samples {args.samples!r}: expected integers separated by commas")
+        if not samples or min(samples) < 1 or max(samples) > 16:
+            ap.error("--samples: each in 1..16")
+        rows = []
+        for path in args.scenes:
+            rows += sweep_samples(path, args.size, args.runs, samples, args.device, log)
+        out = Path(str(args.out) + "_aa")
+        with open(out.with_suffix(".csv"), "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=list(rows[0]))
+            w.writeheader()
+            w.writerows(rows)
+        out.with_suffix(".md").write_text(markdown_samples(rows) + "\n")
+        plotted = plot_samples(rows, out.with_suffix(".png"))
+        print(markdown_samples(rows))
+        print(f"wrote {out.with_suffix('.csv')}, {out.with_suffix('.md')}" + (f", {out.with_suffix('.png')}" if plotted else ""))
+        return 0
     rows = []
     for path in args.scenes:
         rows += sweep(path, args.size, args.runs, leaf_sizes, args.device, log)
