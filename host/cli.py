@@ -82,7 +82,7 @@ def _render(args):
     written_aovs = options.aovs
     if args.verify:
         from . import truth
-        n, name, _, resolving = sampling(scene, options)
+        n, _, name, _, resolving = sampling(scene, options)
         if resolving:
             raise ValueError(f"--verify: compares one sample a pixel, at its centre, with the float64 truth; this "
                              f"render has {n}x{n} samples a pixel and the {name} filter: verify with --samples 1 "

@@ -35,15 +35,15 @@ PROGRAM_FILES = {
 FILE_DEFINES = {
     "layout": (),
     "bound_split": ("MAX_LEVEL", "MAX_EYE_SPLITS", "STALL_LEVEL", "LEAF_SIZE", "LEAF_CATMULL", "REFINE", "FOLD_FLAT",
-                    "PINCH", "SUBDIVISION", "SORT_TILE", "TARGET_ARCH"),
+                    "PINCH", "SUBDIVISION", "SORT_TILE", "JITTER", "TARGET_ARCH"),
     "leaf_sort": ("TARGET_ARCH",),
     "write_leaves": ("LEAF_SAMPLES", "REFINE", "REFINE_TOL", "REFINE_ITERATIONS", "EDGE_TOL", "FOLD_STARTS_S",
                      "FOLD_STARTS_T", "SUBDIVISION", "OWNED_TILES", "SORT_TILE", "ZBUF_ATOMIC64", "ZBUF_RELAXED_LOAD",
                      "TARGET_ARCH", "N_DISTANT", "N_POINT", "HAS_SPECULAR", "SPECULAR_POWER", "SPECULAR_CUTOFF",
-                     "TWO_SIDED", "AOV_NORMAL", "AOV_UV", "HIT_FOOTPRINT", "PREFETCH"),
+                     "TWO_SIDED", "AOV_NORMAL", "AOV_UV", "HIT_FOOTPRINT", "PREFETCH", "JITTER"),
     "commit": ("LEAF_SAMPLES", "ZBUF_ATOMIC64", "TARGET_ARCH"),
-    "frame": ("SORT_TILE", "AOV_NORMAL", "AOV_UV", "NONTEMPORAL_STORES", "TARGET_ARCH"),
-    "shade": ("REFINE", "TARGET_ARCH", "SORT_TILE", "ZBUF_ATOMIC64", "N_DISTANT", "N_POINT", "HAS_SPECULAR", "SPECULAR_POWER", "SPECULAR_CUTOFF", "TWO_SIDED", "AOV_NORMAL", "AOV_UV", "HIT_FOOTPRINT"),
+    "frame": ("SORT_TILE", "AOV_NORMAL", "AOV_UV", "NONTEMPORAL_STORES", "JITTER", "TARGET_ARCH"),
+    "shade": ("REFINE", "TARGET_ARCH", "SORT_TILE", "ZBUF_ATOMIC64", "N_DISTANT", "N_POINT", "HAS_SPECULAR", "SPECULAR_POWER", "SPECULAR_CUTOFF", "TWO_SIDED", "AOV_NORMAL", "AOV_UV", "HIT_FOOTPRINT", "JITTER"),
 }
 PROGRAM_DEFINES = {p: tuple(dict.fromkeys(k for f in files for k in FILE_DEFINES[f]))
                    for p, files in PROGRAM_FILES.items()}
@@ -292,14 +292,15 @@ class KernelArgs:
 _arg_names = {}   # cl.Kernel -> {parameter name: index}
 
 
-def kernel_defines(scene, options, atomic64, cpu=False, relaxed=False, arch=None, x86=False, samples=1):
+def kernel_defines(scene, options, atomic64, cpu=False, relaxed=False, arch=None, x86=False, samples=1,
+                   jitter=False):
     """The one dict of -D defines that specialises the kernels to a scene and its options.
     With options.specialise off every feature is compiled in: light counts become kernel arguments
     (N_DISTANT = N_POINT = -1), specular and both AOVs on (their buffers are then written too).
     cpu: the device is a CPU (owned_tiles); relaxed: it has relaxed atomic loads
     (has_relaxed_loads); arch: the CPU the kernels are compiled for (target_arch), or None; x86:
     PoCL on x86-64 (device_traits); samples: per axis, n x n a pixel (the leaf test's bound and the
-    tiles in samples follow it: leaf_size_samples, sort_tile)."""
+    tiles in samples follow it: leaf_size_samples, sort_tile); jitter: stratified samples (JITTER)."""
     kinds = [light.kind for light in scene.lights]
     n_lit = kinds.count("distant") + kinds.count("point")
     used = set(np.asarray(scene.patch_material).tolist())
@@ -312,7 +313,7 @@ def kernel_defines(scene, options, atomic64, cpu=False, relaxed=False, arch=None
         "STALL_LEVEL": STALL_LEVEL,
         "LEAF_SIZE": leaf_size_samples(options.leaf_size, samples),
         "LEAF_CATMULL": bool(np.float32(options.leaf_size) >= 1.0),
-        "LEAF_SAMPLES": leaf_samples(leaf_size_samples(options.leaf_size, samples)),
+        "LEAF_SAMPLES": leaf_samples(leaf_size_samples(options.leaf_size, samples), jitter),
         "REFINE": bool(options.refine),
         "REFINE_TOL": REFINE_TOL,
         "REFINE_ITERATIONS": REFINE_ITERATIONS,
@@ -323,7 +324,8 @@ def kernel_defines(scene, options, atomic64, cpu=False, relaxed=False, arch=None
         "FOLD_STARTS_T": FOLD_STARTS[1],
         "SUBDIVISION": SUBDIVISION_FORMS.index(options.subdivision),
         "OWNED_TILES": owned,
-        "SORT_TILE": sort_tile(leaf_size_samples(options.leaf_size, samples)),
+        "SORT_TILE": sort_tile(leaf_size_samples(options.leaf_size, samples), jitter),
+        "JITTER": bool(jitter),
         "ZBUF_ATOMIC64": bool(atomic64),
         "ZBUF_RELAXED_LOAD": bool(relaxed) and not owned,  # write_tiles reads its tiles plainly
         "TARGET_ARCH": arch,
@@ -371,10 +373,10 @@ def leaf_size_samples(leaf_size, n):
     return float(leaf_size) if n == 1 else min(float(leaf_size) * n, float(MAX_LEAF_SIDE))
 
 
-def sort_tile(t):
+def sort_tile(t, jitter=False):
     """The side of the tiles the leaf list is sorted by for leaf bounds of t samples: SORT_TILE, or
-    the multiple of 32 (zbuffer.h: ZBUF_MASK) that holds a leaf's box (floor(t) + 1 samples)."""
-    side = int(np.float32(t)) + 1
+    the multiple of 32 (zbuffer.h: ZBUF_MASK) that holds a leaf's box (leaf_samples' side)."""
+    side = int(np.float32(t)) + 1 + bool(jitter)
     return SORT_TILE if side <= SORT_TILE else -(-side // 32) * 32
 
 
@@ -391,7 +393,8 @@ def error_bound(options, n=1):
     return 2.0**0.5 * (max(t, 2.0) if options.leaf_size >= 1.0 else t)
 
 
-def leaf_samples(leaf_size):
-    """Most samples one leaf writes: a bound at most t wide holds floor(t) + 1 sample columns,
-    and Catmull's one-sample leaves (t >= 1) hold one. t as the kernels see it, in float32."""
-    return (int(np.float32(leaf_size)) + 1) ** 2
+def leaf_samples(leaf_size, jitter=False):
+    """Most samples one leaf writes: a bound at most t wide holds floor(t) + 1 sample columns (the
+    cells it touches with stratified samples: floor(t) + 2), and Catmull's one-sample leaves (t >=
+    1) hold one. t as the kernels see it, in float32."""
+    return (int(np.float32(leaf_size)) + 1 + bool(jitter)) ** 2

@@ -1,10 +1,11 @@
-"""Reconstruction filters for many samples per pixel (thesis chapter 7), in float64: the separable
-filter weights of a grid of n x n samples per pixel, and the resolve of samples into pixels in
+"""Reconstruction filters for many samples per pixel (thesis chapter 7), in float64: the filters,
+the stratified samples' positions, and the resolve of samples into pixels in
 NumPy (the twin of kernels/frame.cl: resolve). Imports numpy only, no pyopencl.
 
 A pixel (i, j) covers [i, i + 1) x [j, j + 1); with n samples per axis, sample (I, J) sits at
-((I + 0.5) / n, (J + 0.5) / n) in pixels, so pixel (i, j)'s own samples are I = n i .. n i + n - 1
-(grid positions: i + (a + 0.5) / n). A filter of radius r (half its width, in pixels) weights a
+((I + 0.5) / n, (J + 0.5) / n) in pixels on the grid (i + (a + 0.5) / n), or stratified at
+((I + jx) / n, (J + jy) / n), jx, jy = sample_jitter(I, J, 0 | 1) in [0, 1); pixel (i, j)'s own
+samples are I = n i .. n i + n - 1. A filter of radius r (half its width, in pixels) weights a
 sample at offset d from the pixel's centre by f(dx) f(dy). The radii are pbrt-v3's defaults (box
 0.5, triangle 2, gaussian 2 with alpha 2, mitchell 2 with B = C = 1/3, lanczos 4 with tau 3), and
 catmull-rom is Mitchell's B = 0, C = 1/2 at radius 2 (RenderMan's width 4).
@@ -31,6 +32,7 @@ def evaluate(name, radius, d):
     d = np.asarray(d, dtype=np.float64)
     inside = np.abs(d) < radius
     if name == "box":
+        inside = np.abs(d) <= radius
         w = np.ones_like(d)
     elif name == "triangle":
         w = np.maximum(0.0, radius - np.abs(d))
@@ -51,35 +53,46 @@ def radius_of(name, width):
     return DEFAULT_RADIUS[name] if width is None else 0.5 * float(width)
 
 
-def weights(name, radius, n):
-    """(k0, w): the weights of the samples at offsets k = k0 .. k0 + len(w) - 1 from a pixel's first
-    own sample (I = n i + k), the same for every pixel: f(((k + 0.5) / n) - 0.5). Offsets whose
-    weight is 0 at both ends are left out."""
-    reach = int(math.ceil(radius * n)) + n
-    k = np.arange(-reach, reach + n)
-    w = evaluate(name, radius, (k + 0.5) / n - 0.5)
-    nz = np.flatnonzero(w != 0.0)
-    if not len(nz):
-        raise ValueError(f"filter {name} of width {2 * radius:g} reaches no sample at {n} samples per axis: "
-                         f"use a wider filter")
-    return int(k[nz[0]]), w[nz[0]:nz[-1] + 1]
+def sample_jitter(i, j, axis):
+    """The position of sample (i, j) of the sample grid in its cell along axis 0 (x) or 1 (y), in
+    [0, 1), for stratified sampling: kernels/shading.h's sample_jitter, in the same uint32
+    arithmetic (float32 exact)."""
+    u = lambda v: np.asarray(v, dtype=np.uint32)
+    with np.errstate(over="ignore"):
+        h = u(i) * np.uint32(0x9E3779B1) + u(j) * np.uint32(0x85EBCA77) + u(axis) * np.uint32(0xC2B2AE3D) \
+            + np.uint32(0x27D4EB2F)
+        h ^= h >> np.uint32(16)
+        h *= np.uint32(0x85EBCA6B)
+        h ^= h >> np.uint32(13)
+        h *= np.uint32(0xC2B2AE35)
+        h ^= h >> np.uint32(16)
+    return (h >> np.uint32(8)).astype(np.float64) * 2.0**-24
 
 
-def resolve(samples, n, k0, w):
+def reach(radius, n):
+    """(k0, taps): the sample offsets k = k0 .. k0 + taps - 1 from a pixel's first own sample (I =
+    n i + k) whose samples the filter can reach, wherever in its cell each sample sits."""
+    lo = int(math.floor(n * (0.5 - radius))) - 1
+    hi = int(math.ceil(n * (0.5 + radius)))
+    return lo, hi - lo + 1
+
+
+def resolve(samples, n, name, radius, jitter=False):
     """The filtered pixels of a sample image (H n, W n, C) float: each pixel the weighted mean of the
-    samples its filter reaches inside the image, weights normalised per pixel (float64)."""
+    samples its filter reaches inside the image, at their positions (jitter: stratified,
+    sample_jitter), weights normalised per pixel, in float64 (kernels/frame.cl: resolve)."""
     sh, sw = samples.shape[:2]
     h, wd = sh // n, sw // n
-    out = np.zeros((h, wd) + samples.shape[2:])
-    norm = np.zeros((h, wd))
-    s = samples.astype(np.float64)
-    for ky, wy in enumerate(w):
-        for kx, wx in enumerate(w):
-            rows = n * np.arange(h) + k0 + ky
-            cols = n * np.arange(wd) + k0 + kx
-            ok = ((rows >= 0) & (rows < sh))[:, None] & ((cols >= 0) & (cols < sw))[None, :]
-            vals = s[np.clip(rows, 0, sh - 1)][:, np.clip(cols, 0, sw - 1)]
-            ww = wy * wx * ok
-            out += (ww.reshape(ww.shape + (1,) * (s.ndim - 2))) * vals
-            norm += ww
-    return out / norm.reshape(norm.shape + (1,) * (s.ndim - 2))
+    s = samples.astype(np.float64).reshape(sh, sw, -1)
+    J, I = np.mgrid[0:sh, 0:sw]
+    px = (I + (sample_jitter(I, J, 0) if jitter else 0.5)) / n
+    py = (J + (sample_jitter(I, J, 1) if jitter else 0.5)) / n
+    k0, taps = reach(radius, n)
+    out = np.zeros((h, wd, s.shape[2]))
+    for y in range(h):
+        rows = slice(max(0, n * y + k0), min(sh, n * y + k0 + taps))
+        for x in range(wd):
+            cols = slice(max(0, n * x + k0), min(sw, n * x + k0 + taps))
+            w = evaluate(name, radius, px[rows, cols] - (x + 0.5)) * evaluate(name, radius, py[rows, cols] - (y + 0.5))
+            out[y, x] = (w[..., None] * s[rows, cols]).sum((0, 1)) / w.sum()
+    return out.reshape((h, wd) + samples.shape[2:])

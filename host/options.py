@@ -12,6 +12,7 @@ SUBDIVISION_FORMS = ("restriction", "casteljau", "catmull")
 LEAF_WRITES = ("auto", "owned", "atomic")
 MIN_LEAF_SIZE, MAX_LEAF_SIZE = 1.0 / 64, 16.0  # samples; a leaf writes at most (MAX_LEAF_SIZE + 1)^2 samples
 MAX_SAMPLES = 16  # per axis: 256 samples a pixel
+SAMPLERS = ("stratified", "grid")
 MAX_FILTER_WIDTH = 16.0  # pixels
 MAX_BUDGET_MIB = 2**24  # 16 TiB: beyond any device; the pool is capped by the device's allocation limit
 
@@ -33,6 +34,10 @@ class RenderOptions:
     samples: int | None = _opt(None, f"samples per pixel along each axis, 1..{MAX_SAMPLES} (n x n a pixel, at "
                                      "i + (a + 0.5)/n; default: the scene's image.samples, else 1)", type=int,
                                 bench=False)
+    sampler: str | None = _opt(None, "where the samples sit: stratified (each jittered in its cell of the "
+                                     "pixel's n x n, by a fixed hash: the same frame every run; with --refine) or "
+                                     "grid (the cells' centres); default: the scene's image.sampler, else "
+                                     "stratified", type=str, choices=SAMPLERS)
     filter: str | None = _opt(None, "the reconstruction filter of many samples: " + ", ".join(FILTERS)
                                     + " (default: the scene's image.filter, else box)", type=str, choices=FILTERS)
     filter_width: float | None = _opt(None, "the filter's width in pixels (default: the scene's "
@@ -88,6 +93,8 @@ class RenderOptions:
         if self.samples is not None and (isinstance(self.samples, bool) or not isinstance(self.samples, int)
                                          or not 1 <= self.samples <= MAX_SAMPLES):
             raise ValueError(f"samples: expected an integer in 1..{MAX_SAMPLES} (per axis), got {self.samples!r}")
+        if self.sampler is not None and self.sampler not in SAMPLERS:
+            raise ValueError(f"sampler: expected one of {', '.join(SAMPLERS)}, got {self.sampler!r}")
         if self.filter is not None and self.filter not in FILTERS:
             raise ValueError(f"filter: expected one of {', '.join(FILTERS)}, got {self.filter!r}")
         if self.filter_width is not None and (isinstance(self.filter_width, bool)

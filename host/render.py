@@ -77,6 +77,7 @@ class RenderStats:
     error_bound_px: float                 # guaranteed sample-to-surface distance (device.error_bound)
     max_error_px: float                   # the largest such distance measured over written samples
     samples: int = 1                      # per axis: n x n a pixel (render.sampling)
+    sampler: str = "grid"                 # 'stratified' where the samples were jittered
     filter: str = "box"                   # the reconstruction filter, and its radius in pixels
     filter_radius: float = 0.5
 
@@ -88,7 +89,8 @@ class RenderStats:
         """The --stats report as text."""
         lines = [f"device       {self.device}",
                  f"image        {self.width}x{self.height}, {self.patches} patches, z-buffer {self.zbuffer}"
-                 + (f", {self.samples}x{self.samples} samples a pixel, {self.filter} filter {2 * self.filter_radius:g} px wide"
+                 + (f", {self.samples}x{self.samples} {self.sampler} samples a pixel, {self.filter} filter "
+                    f"{2 * self.filter_radius:g} px wide"
                     if self.samples > 1 or self.filter != "box" else ""),
                  f"pieces       {self.pieces} after the host's float64 splits, {self.pieces_culled} culled there",
                  f"time         {self.total_ms:.2f} ms total"
@@ -180,17 +182,20 @@ def _at(scene, key):
 
 
 def sampling(scene, options):
-    """(n, filter, radius, resolve) of a render: samples per axis, the filter and its radius in
-    pixels (options first, then the scene's image keys; a filter named by the options takes its
-    default width unless the options give one), and whether samples are resolved into
-    pixels (all but one sample per pixel with the box of width 1: the samples are the pixels)."""
+    """(n, jitter, filter, radius, resolve) of a render: samples per axis, whether they are
+    stratified (the sampler, with more than one sample and refinement: without Newton a leaf's
+    samples are listed by their cells' centres), the filter and its radius in pixels (options
+    first, then the scene's image keys; a filter named by the options takes its default width
+    unless the options give one), and whether samples are resolved into pixels (all but one sample
+    per pixel with the box of width 1: the samples are the pixels)."""
     n = options.samples or scene.samples
+    jitter = n > 1 and (options.sampler or scene.sampler) == "stratified" and bool(options.refine)
     name = options.filter or scene.filter
     width = options.filter_width
     if width is None and name == scene.filter:   # the scene's width belongs to the scene's filter
         width = scene.filter_width
     radius = filters.radius_of(name, width)
-    return n, name, radius, not (n == 1 and name == "box" and radius == 0.5)
+    return n, jitter, name, radius, not (n == 1 and name == "box" and radius == 0.5)
 
 
 def check_frame(scene, options, dev, extra_bytes=0, output=None):
@@ -204,11 +209,11 @@ def check_frame(scene, options, dev, extra_bytes=0, output=None):
     cpu = bool(dev.type & cl.device_type.CPU)
     owned = devmod.owned_tiles(options, cpu)
     aovs = options.aovs if options.specialise else AOV_NAMES
-    n, _, _, resolving = sampling(scene, options)
+    n, jitter, _, _, resolving = sampling(scene, options)
     what = f"a {width}x{height} image" + (f" of {n}x{n} samples a pixel" if n > 1 else "")
     if n > 1:
         size_key += ", samples" + ("" if options.samples else f" ({_at(scene, 'image.samples')})")
-    tile = devmod.sort_tile(devmod.leaf_size_samples(options.leaf_size, n))
+    tile = devmod.sort_tile(devmod.leaf_size_samples(options.leaf_size, n), jitter)
     frame, largest = memory.frame_bytes(width, height, len(aovs), owned, tile, n, resolving)
     limit = min(dev.global_mem_size * MAX_FRAME_BYTES_FRACTION, dev.max_mem_alloc_size * 4)
     if (frame > limit or largest > dev.max_mem_alloc_size
@@ -287,7 +292,7 @@ class Renderer:
         check_frame(scene, options, dev)
         atomic64 = _zbuffer_mode(dev, options)
         t0 = time.perf_counter()
-        n, filter_name, radius, resolving = sampling(scene, options)
+        n, jitter, filter_name, radius, resolving = sampling(scene, options)
         sw, sh = n * width, n * height   # the sample grid: the subdivision's raster
         view = make_view(scene.camera, sw, sh)
         fov_key = _at(scene, "camera.fov_y")
@@ -304,7 +309,7 @@ class Renderer:
         host_ms = 1e3 * (time.perf_counter() - t0)
         t_build, built = time.perf_counter(), len(devmod._built)
         ctx, queue = self.context, self.queue
-        defines = devmod.kernel_defines(scene, options, atomic64, **self.traits, samples=n)
+        defines = devmod.kernel_defines(scene, options, atomic64, **self.traits, samples=n, jitter=jitter)
         kernels = {name: self.kernels(name, defines) for name in ("subdivide", "commit", "shade")}
         limit = devmod.kernel_work_group_limit(kernels["subdivide"].bound_split, dev)
         if options.work_group_size > limit:
@@ -358,9 +363,8 @@ class Renderer:
         if not owned:
             events.append(("shade", shade(self, kernels["shade"], frame, scene)))
         if resolving:
-            k0, weights = filters.weights(filter_name, radius, n)
-            events.append(("resolve", Resolve(self, kernels["shade"], frame, pixels_g, n, width, height, k0,
-                                              weights).enqueue()))
+            events.append(("resolve", Resolve(self, kernels["shade"], frame, pixels_g, n, width, height,
+                                              filter_name, radius).enqueue()))
         images, read_events = read_outputs(queue, images, pixels_g)
         collect_counts(sub)
         total_ms = host_ms + 1e3 * (time.perf_counter() - t0)
@@ -384,7 +388,7 @@ class Renderer:
             samples_written=sub.samples_written, samples_rejected=sub.samples_rejected,
             samples_occluded=sub.samples_occluded, leaf_sorts=sub.leaf_sorts,
             error_bound_px=devmod.error_bound(options, n), max_error_px=sub.max_error_samples,
-            samples=n, filter=filter_name, filter_radius=radius)
+            samples=n, sampler="stratified" if jitter else "grid", filter=filter_name, filter_radius=radius)
         c = sub.counts
         if c["depth_limit"] + c["precision_limit"] + c["eye_discards"]:
             warnings.warn(f"subpatches whose bounds still held several samples were discarded, so the image "

@@ -122,6 +122,7 @@ class Scene:
     objects: tuple[ObjectInfo, ...]
     warnings: tuple[str, ...]  # every warning message emitted while loading
     samples: int = 1  # image.samples: per axis, n x n a pixel
+    sampler: str = "stratified"  # image.sampler (options.SAMPLERS)
     filter: str = "box"  # image.filter (filters.FILTERS)
     filter_width: float | None = None  # image.filter_width in pixels (None: the filter's default)
 
@@ -130,7 +131,7 @@ LIGHT_KINDS = ("ambient", "distant", "point")
 DEFAULT_MATERIAL = Material(name="default")
 
 _TOP_KEYS = ("image", "camera", "lights", "materials", "objects")
-_IMAGE_KEYS = ("width", "height", "background", "samples", "filter", "filter_width")
+_IMAGE_KEYS = ("width", "height", "background", "samples", "sampler", "filter", "filter_width")
 _CAMERA_KEYS = ("eye", "look_at", "up", "fov_y", "near")
 _LIGHT_KEYS = {
     "ambient": ("type", "color", "intensity"),
@@ -442,7 +443,7 @@ class _SceneReader:
         if not isinstance(data, dict):
             raise _Invalid("", f"expected a JSON object at the top level, got {_describe(data)}")
         root = self.check_keys(data, "", _TOP_KEYS, required=("camera",))
-        width, height, background, samples, filt, filter_width = self.image(root.get("image", {}))
+        width, height, background, samples, sampler, filt, filter_width = self.image(root.get("image", {}))
         camera = self.camera(root["camera"])
         materials = self.materials(root.get("materials", {}))
         lights = self.lights(root["lights"], camera) if "lights" in root else _default_lights(camera)
@@ -465,13 +466,14 @@ class _SceneReader:
             objects=objects,
             warnings=tuple(self.warnings),
             samples=samples,
+            sampler=sampler,
             filter=filt,
             filter_width=filter_width,
         )
 
     def image(self, value: Any) -> tuple:
         from .filters import FILTERS
-        from .options import MAX_FILTER_WIDTH, MAX_SAMPLES
+        from .options import MAX_FILTER_WIDTH, MAX_SAMPLES, SAMPLERS
         f = self.fields(value, "image", _IMAGE_KEYS)
         width = _integer(f.get("width", 512), "image.width", lo=1)
         height = _integer(f.get("height", 512), "image.height", lo=1)
@@ -479,11 +481,12 @@ class _SceneReader:
         samples = _integer(f.get("samples", 1), "image.samples", lo=1)
         if samples > MAX_SAMPLES:
             raise _Invalid("image.samples", f"expected at most {MAX_SAMPLES} (per axis), got {samples}")
+        sampler = _choice(f.get("sampler", "stratified"), "image.sampler", SAMPLERS, "sampler")
         filt = _choice(f.get("filter", "box"), "image.filter", FILTERS, "filter")
         filter_width = None
         if "filter_width" in f:
             filter_width = _number(f["filter_width"], "image.filter_width", lo=0.0, hi=MAX_FILTER_WIDTH, lo_open=True)
-        return width, height, background, samples, filt, filter_width
+        return width, height, background, samples, sampler, filt, filter_width
 
     def camera(self, value: Any) -> Camera:
         f = self.fields(value, "camera", _CAMERA_KEYS, required=("eye", "look_at"))

@@ -24,6 +24,8 @@
                            2 Catmull's adds and shifts along the same path, O(level).
                            docs/numerical-stability.md gives the float32 error of each.
      SORT_TILE       uint  the side of the screen tiles the leaf list is sorted by (leaf_key)
+     JITTER          0|1   stratified samples (shading.h: sample_jitter): a bound holds the samples
+                           of the cells it touches
      TARGET_ARCH     see target.h
 
    The bound: with every control point in front of the near plane (w > near) the patch lies in the
@@ -54,8 +56,13 @@ inline int split_along_u(const float x[16], const float y[16])
 /* The sample columns (or rows) in [lo, hi] clipped to [0, n): first index and count. */
 inline int samples_in(float lo, float hi, uint n, int* first)
 {
+#if JITTER  /* the cells [i, i + 1) the bound touches: each cell's sample lies anywhere in it */
+    float a = floor(fmax(lo, -1.0f));
+    float b = floor(fmin(hi, (float)n));
+#else
     float a = ceil(fmax(lo - 0.5f, -1.0f));
     float b = floor(fmin(hi - 0.5f, (float)n));
+#endif
     int i0 = max((int)a, 0), i1 = min((int)b, (int)n - 1);
     *first = i0;
     return max(i1 - i0 + 1, 0);
@@ -204,7 +211,11 @@ inline int classify(__global const clip_patch* patch, work_item it, uint ws, uin
 #if LEAF_CATMULL
     /* One sample of the whole (unclipped) grid: a box reaching past the frame's edge by half a
        sample or more holds grid points outside it too. */
+#if JITTER
+    leaf |= ni == 1 && nj == 1 && xmin >= 0.0f && xmax < (float)ws && ymin >= 0.0f && ymax < (float)hs;
+#else
     leaf |= ni == 1 && nj == 1 && xmin > -0.5f && xmax < (float)ws + 0.5f && ymin > -0.5f && ymax < (float)hs + 0.5f;
+#endif
 #endif
     box->folds = 0;
     if (leaf) {

@@ -11,7 +11,7 @@
    Compile-time constants (host/device.py: kernel_defines):
      REFINE        0|1   the leaves were refined (write_leaves.cl): the hit lies on the sample's ray
      N_DISTANT, N_POINT, HAS_SPECULAR, SPECULAR_POWER, SPECULAR_CUTOFF, TWO_SIDED, AOV_NORMAL,
-     AOV_UV, HIT_FOOTPRINT  see shading.h
+     AOV_UV, HIT_FOOTPRINT, JITTER  see shading.h
      SORT_TILE, TARGET_ARCH  see zbuffer.h (ZBUF_INDEX), target.h */
 #include "target.h"
 #include "records.h"
@@ -48,7 +48,7 @@ __kernel void shade(
     float u = clamp(r.u, 0.0f, 1.0f), v = clamp(r.v, 0.0f, 1.0f);
     float3 n = vload3(0, r.normal);
     float Z = as_float((uint)(key >> 32));
-    lanes3 P = ray_point(&sh, (float)x + 0.5f, (float)y + 0.5f, Z);
+    lanes3 P = ray_point(&sh, (float)x + sample_jitter(x, y, 0u), (float)y + sample_jitter(x, y, 1u), Z);
     if (!(dot(n, n) > 0.0f)) {
         float3 c[16], p;
         world_points(patches + r.patch, c);

@@ -21,7 +21,9 @@
                          the patch and its (u, v) in float64: host/render.py)
      HIT_FOOTPRINT 0|1   fill each hit's footprint in (u, v) (hit_footprint); on only where
                          shading reads it (no shading does yet)
-     NONTEMPORAL_STORES 0|1  the clear's background in non-temporal stores (STORE8; PoCL on x86) */
+     NONTEMPORAL_STORES 0|1  the clear's background in non-temporal stores (STORE8; PoCL on x86)
+     JITTER        0|1   stratified samples: sample (i, j) of the sample grid at (i + sample_jitter(i,
+                         j, 0), j + sample_jitter(i, j, 1)), else at (i + 0.5, j + 0.5) */
 #ifndef PATCHCL_SHADING_H
 #define PATCHCL_SHADING_H
 
@@ -284,6 +286,20 @@ inline lanes3 shade_points(const shading* sh, const material* m, lanes3 P, lanes
    surface is seen edge on. Both paths evaluate it here, on the piece's net at the hit's (u, v), so
    that their frames stay identical (a leaf's own net rounds otherwise). */
 typedef struct { lanes dudx, dvdx, dudy, dvdy; } uv_footprint;
+
+/* Where sample (i, j) of the sample grid sits in its cell, along axis 0 (x) or 1 (y): with JITTER a
+   fixed hash of (i, j, axis) in [0, 1), 24 bits (host/filters.py: sample_jitter, its twin), so that
+   frames are the same run to run and on every device; else the cell's centre. */
+inline float sample_jitter(uint i, uint j, uint axis)
+{
+#if JITTER
+    uint h = i * 0x9E3779B1u + j * 0x85EBCA77u + axis * 0xC2B2AE3Du + 0x27D4EB2Fu;
+    h ^= h >> 16; h *= 0x85EBCA6Bu; h ^= h >> 13; h *= 0xC2B2AE35u; h ^= h >> 16;
+    return (float)(h >> 8) * 0x1p-24f;
+#else
+    return 0.5f;
+#endif
+}
 
 /* A cubic's Bernstein basis B and its derivative D at t, in lanes. */
 inline void cubic_basis(lanes t, lanes B[4], lanes D[4])

@@ -24,6 +24,7 @@
      ZBUF_ATOMIC64, ZBUF_RELAXED_LOAD  see zbuffer.h
      N_DISTANT, N_POINT, HAS_SPECULAR, SPECULAR_POWER, SPECULAR_CUTOFF, TWO_SIDED, AOV_NORMAL, AOV_UV,
      HIT_FOOTPRINT         see shading.h (write_tiles shades the samples it wins)
+     JITTER          0|1   stratified samples (shading.h: sample_jitter); only with REFINE
      PREFETCH        0|1   write_tiles prefetches each leaf's record and the lines its box writes
                            (PoCL on x86: __builtin_prefetch)
      TARGET_ARCH     see target.h */
@@ -77,6 +78,18 @@ inline lane_mask world_normal8(const float du[3][12], const float dv[3][12], lan
     lanes k = select((lanes)0.0f, rsqrt(nn), ok);
     for (int c = 0; c < 3; ++c) n[c] *= k;
     return ok;
+}
+
+/* Sample (box.i0 + col, box.j0 + row)'s position along axis 0 (x) or 1 (y) relative to the box's
+   first sample cell's centre (i0 + 0.5, j0 + 0.5): col (row) on the grid, plus its jitter's offset
+   from the cell's centre with JITTER (shading.h: sample_jitter). */
+inline float sample_offset(sample_box box, int col, int row, uint axis)
+{
+#if JITTER
+    return (float)(axis ? row : col) + (sample_jitter((uint)(box.i0 + col), (uint)(box.j0 + row), axis) - 0.5f);
+#else
+    return (float)(axis ? row : col);
+#endif
 }
 
 /* What the leaves of a work-item did, into the statistics at its end (ADD_LEAF_STATS). */
@@ -276,7 +289,8 @@ inline void write_leaf(__global const clip_patch* patch, sample_box box, work_it
     nc = 0;
     for (int q = 0; q < listed; ++q) {
         int k = cand[q], col = k & 0xff, row = k >> 8;
-        float a = nu_x * (float)col + nu_y * (float)row, b = nv_x * (float)col + nv_y * (float)row;
+        float fx = sample_offset(box, col, row, 0u), fy = sample_offset(box, col, row, 1u);
+        float a = nu_x * fx + nu_y * fy, b = nv_x * fx + nv_y * fy;
         cand[nc] = (ushort)k;
         nc += a >= lo_u && a <= hi_u && b >= lo_v && b <= hi_v;
     }
@@ -294,7 +308,17 @@ inline void write_leaf(__global const clip_patch* patch, sample_box box, work_it
         int8 col = k & 0xff, row = k >> 8;
         uint I[8];
         vstore8(ZBUF_INDEX(convert_uint8(box.i0 + col), convert_uint8(box.j0 + row), tiles_x), 0, I);
+#if JITTER
+        float JX[8], JY[8];
+        for (int l = 0; l < 8; ++l) {
+            JX[l] = sample_jitter((uint)(box.i0 + (K[l] & 0xff)), (uint)(box.j0 + (K[l] >> 8)), 0u);
+            JY[l] = sample_jitter((uint)(box.i0 + (K[l] & 0xff)), (uint)(box.j0 + (K[l] >> 8)), 1u);
+        }
+        lanes jx = vload8(0, JX), jy = vload8(0, JY);
+        lanes sx = convert_float8(col) + jx - 0.5f, sy = convert_float8(row) + jy - 0.5f;
+#else
         lanes sx = convert_float8(col), sy = convert_float8(row);
+#endif
         lanes a, b, s, t, depth, err;
         linear_start(Xc, Yc, Wc, sx, sy, &a, &b);
         if (box.folds) {  /* lane 0 keeps the linear start, the others spread over the leaf */
@@ -328,7 +352,11 @@ inline void write_leaf(__global const clip_patch* patch, sample_box box, work_it
                     NX[l] = nl.x; NY[l] = nl.y; NZ[l] = nl.z;
                 }
         }
+#if JITTER  /* as shade.cl: sample (i, j) at (i + jitter, j + jitter) */
+        lanes px = convert_float8(box.i0 + col) + jx, py = convert_float8(box.j0 + row) + jy;
+#else
         lanes px = convert_float8(box.i0 + col) + 0.5f, py = convert_float8(box.j0 + row) + 0.5f;
+#endif
         lanes hu = rect.u0 + s * rect.su, hv = rect.v0 + t * rect.sv;
         shading_hit sample_hit = {ray_point(&out->sh, px, py, depth), (lanes3){vload8(0, NX), vload8(0, NY), vload8(0, NZ)},
                                   hu, hv, FOOTPRINT_AT(patch, hu, hv)};

@@ -6,7 +6,9 @@ outputs' conventions (depth, normal and (u, v) from the pixel's nearest own samp
   each pixel square the patch covers within 1/n for n x n grid samples (each of the n sample
   columns a straight edge crosses miscounts its strip by less than one sample).
 - A constant image stays constant under every filter, at every pixel up to the image's edges
-  (weights normalised per pixel), and a filter's weights reach the pixel's own samples.
+  (weights normalised per pixel), on the grid and stratified; every filter weighs the pixel's own
+  samples; the resolve kernel against its NumPy twin on random planes, on the grid and jittered.
+- Stratified frames are the same run to run and on both leaf-writing paths.
 - n x n samples of a W x H frame with leaves of t pixels are the samples of the 1-sample frame of
   nW x nH with leaves of n t samples: the resolved
   colour and alpha are filters.resolve of those within float32 rounding (Mitchell's negative lobes
@@ -64,7 +66,10 @@ def _clip_area(poly, x0, y0):
 
 @pytest.mark.parametrize("angle", [3.0, 17.0, 45.0, 71.0])
 @pytest.mark.parametrize("n", [2, 4])
-def test_straight_edge_alpha_is_the_exact_area_within_one_over_n(angle, n):
+@pytest.mark.parametrize("sampler", ["grid", "stratified"])
+def test_straight_edge_alpha_is_the_exact_area_within_the_sampling_bound(angle, n, sampler):
+    """Grid: within 1/n. Stratified: within 2/n (a line crosses at most two cells of a column of the
+    pixel's n x n, in the direction along which it runs at most 45 degrees from the column)."""
     size = 32
     t = np.tan(np.radians(angle))
     # the patch: everything left of a line through (16.3, 16.1) at `angle` from the vertical
@@ -75,12 +80,14 @@ def test_straight_edge_alpha_is_the_exact_area_within_one_over_n(angle, n):
     c30, c33 = ext(top, bottom), ext2(top, bottom)
     quad = [c00, c30, c03, c33]
     scene = make_scene([_raster_quad(quad, size=size)], width=size, height=size)
-    r = patchcl.render(scene, patchcl.RenderOptions(samples=n))
+    r = patchcl.render(scene, patchcl.RenderOptions(samples=n, sampler=sampler))
+    assert r.stats.sampler == sampler
     poly = [c00, c30, c33, c03]
     area = np.array([[_clip_area(poly, i, j) for i in range(size)] for j in range(size)])
     edge = (area > 0) & (area < 1)
     assert edge.sum() >= size - 2
-    assert np.abs(r.alpha - area).max() <= 1.0 / n + 1e-6, np.abs(r.alpha - area).max()
+    bound = (1.0 if sampler == "grid" else 2.0) / n
+    assert np.abs(r.alpha - area).max() <= bound + 1e-6, np.abs(r.alpha - area).max()
     assert (r.alpha[area == 1] == 1).all() and (r.alpha[area == 0] == 0).all()
 
 
@@ -91,8 +98,8 @@ def test_a_constant_image_stays_constant_under_every_filter(name):
     big = _raster_quad([(-50, -50), (90, -50), (-50, 90), (90, 90)], size=40)
     scene = make_scene([big], width=40, height=24, lights=[{"type": "ambient", "intensity": 0.5}])
     want = np.float32(0.5) * np.array([0.5, 0.6, 0.7], np.float32)
-    for n in (2, 3):
-        r = patchcl.render(scene, patchcl.RenderOptions(samples=n, filter=name))
+    for n, sampler in ((2, "grid"), (3, "stratified")):
+        r = patchcl.render(scene, patchcl.RenderOptions(samples=n, filter=name, sampler=sampler))
         np.testing.assert_allclose(r.color, np.broadcast_to(want, r.color.shape), rtol=2e-6)
         np.testing.assert_allclose(r.alpha, 1.0, rtol=2e-6)
     empty = patchcl.scene_from_dict({"image": {"width": 20, "height": 12, "background": [0.2, 0.4, 0.8]},
@@ -103,15 +110,80 @@ def test_a_constant_image_stays_constant_under_every_filter(name):
 
 
 @pytest.mark.parametrize("name", filters.FILTERS)
-def test_filter_weights_reach_the_own_samples(name):
-    """The weights of each filter at its default radius: those of a pixel's own samples (k in 0..n-1)
-    are positive, and the table is symmetric about the pixel's centre."""
+def test_filters_weigh_the_own_samples_and_reach_covers_the_support(name):
+    """Each filter at its default radius gives every own sample of a pixel a positive weight,
+    wherever in its cell it sits, is symmetric, and is 0 beyond the offsets filters.reach lists."""
+    r = filters.DEFAULT_RADIUS[name]
     for n in (1, 2, 4):
-        k0, w = filters.weights(name, filters.DEFAULT_RADIUS[name], n)
-        own = w[-k0:-k0 + n]
-        assert (own > 0).all()
-        np.testing.assert_allclose(w, w[::-1], atol=1e-12)
-        assert k0 + len(w) - 1 == -k0 + n - 1
+        own = (np.arange(n)[:, None] + np.linspace(0, 1, 9, endpoint=False)[None, :]) / n - 0.5
+        assert (filters.evaluate(name, r, own) > 0).all()
+        d = np.linspace(-r - 1, r + 1, 101)
+        np.testing.assert_allclose(filters.evaluate(name, r, d), filters.evaluate(name, r, -d), atol=1e-12)
+        k0, taps = filters.reach(r, n)
+        outside = np.concatenate([np.arange(k0 - 3 * n, k0), np.arange(k0 + taps, k0 + taps + 3 * n)])
+        pos = (outside[:, None] + np.linspace(0, 1, 9, endpoint=False)[None, :]) / n - 0.5
+        assert (filters.evaluate(name, r, pos) == 0).all()
+
+
+@pytest.mark.parametrize("jitter", [False, True])
+def test_resolve_kernel_matches_its_numpy_twin(jitter):
+    """frame.cl's resolve on random sample planes (colour in [-1, 2], alpha in [0, 1], depth with
+    misses) against filters.resolve, every filter, odd sizes: colour and alpha within 2e-6 (float32
+    weights), depth and the nearest sample's normal and (piece, u, v) exactly."""
+    import pyopencl as cl
+    from patchcl import device as devmod
+    from patchcl.device import KernelArgs
+    rng = np.random.default_rng(5)
+    n, w, h = 3, 7, 5
+    sh, sw = n * h, n * w
+    planes = {"color": rng.uniform(-1, 2, (sh, sw, 3)), "alpha": rng.uniform(0, 1, (sh, sw)),
+              "depth": np.where(rng.random((sh, sw)) < 0.3, np.inf, rng.uniform(1, 9, (sh, sw))),
+              "normal": rng.normal(size=(sh, sw, 3)), "patch_uv": rng.uniform(0, 5, (sh, sw, 3))}
+    planes = {k: np.ascontiguousarray(v, np.float32) for k, v in planes.items()}
+    dev = devmod.select_device(None)
+    ctx = devmod.shared_context(dev)
+    queue = cl.CommandQueue(ctx)
+    scene = patchcl.scene_from_dict({"camera": {"eye": [0, -5, 0], "look_at": [0, 0, 0]}, "objects": []})
+    defines = devmod.kernel_defines(scene, patchcl.RenderOptions(aovs=("normal", "uv")), True,
+                                    **devmod.device_traits(dev), samples=n, jitter=jitter)
+    prog = devmod.build_program(ctx, "shade", defines)
+    mf = cl.mem_flags
+    s_bufs = {"s_" + k: cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=v) for k, v in planes.items()}
+    for name in filters.FILTERS:
+        radius = filters.DEFAULT_RADIUS[name]
+        out = {k: np.empty((h, w) + v.shape[2:], np.float32) for k, v in planes.items()}
+        o_bufs = {k: cl.Buffer(ctx, mf.WRITE_ONLY, v.nbytes) for k, v in out.items()}
+        k0, taps = filters.reach(radius, n)
+        args = KernelArgs(cl.Kernel(prog, "resolve"), kind=np.int32(filters.FILTERS.index(name)),
+                          radius=np.float32(radius), k0=np.int32(k0), taps=np.int32(taps), n=np.uint32(n),
+                          width=np.uint32(w), height=np.uint32(h), **s_bufs, **o_bufs)
+        cl.enqueue_nd_range_kernel(queue, args.kernel, (16, 8), None)
+        for k in out:
+            cl.enqueue_copy(queue, out[k], o_bufs[k])
+        for k in ("color", "alpha"):
+            np.testing.assert_allclose(out[k], filters.resolve(planes[k], n, name, radius, jitter), atol=2e-6,
+                                       err_msg=f"{name} {k}")
+        blocks = planes["depth"].reshape(h, n, w, n).transpose(0, 2, 1, 3).reshape(h, w, n * n)
+        assert np.array_equal(out["depth"], blocks.min(-1))
+        first = np.argmin(blocks, -1)
+        rows = n * np.arange(h)[:, None] + first // n
+        cols = n * np.arange(w)[None, :] + first % n
+        hit = np.isfinite(out["depth"])
+        assert np.array_equal(out["normal"][hit], planes["normal"][rows, cols][hit])
+        assert np.array_equal(out["patch_uv"][hit], planes["patch_uv"][rows, cols][hit])
+        assert (out["patch_uv"][~hit] == [-1, 0, 0]).all()
+
+
+def test_stratified_frames_repeat_and_agree_on_both_paths(teapot):
+    frames = [patchcl.render(teapot, patchcl.RenderOptions(width=48, height=40, samples=3, aovs=("normal", "uv"),
+                                                           leaf_writes=lw)) for lw in ("owned", "owned", "atomic")]
+    assert frames[0].stats.sampler == "stratified" and frames[0].stats.defines["JITTER"] is True
+    for f in frames[1:]:
+        for name in ("color", "alpha", "z", "normal", "patch", "uv"):
+            assert getattr(frames[0], name).tobytes() == getattr(f, name).tobytes(), name
+    grid = patchcl.render(teapot, patchcl.RenderOptions(width=48, height=40, samples=3, sampler="grid"))
+    assert not np.array_equal(grid.color, frames[0].color)       # the samples did move
+    assert abs(grid.alpha.sum() - frames[0].alpha.sum()) < 0.01 * grid.alpha.sum()
 
 
 @pytest.mark.parametrize("leaf_writes", ["owned", "atomic"])
@@ -120,13 +192,14 @@ def test_samples_resolve_as_the_numpy_twin_of_the_same_samples_as_pixels(teapot,
     for n, name, leaf in ((2, "mitchell", 8.0), (3, "gaussian", 4.0), (2, "box", 8.0)):
         # the leaf test's bound is leaf_size pixels, n leaf_size samples: the same as the big frame's
         aa = patchcl.render(teapot, patchcl.RenderOptions(width=w, height=h, samples=n, filter=name, leaf_size=leaf,
+                                                          sampler="grid",
                                                           aovs=("normal", "uv"), leaf_writes=leaf_writes))
         big = patchcl.render(teapot, patchcl.RenderOptions(width=n * w, height=n * h, aovs=("normal", "uv"),
                                                            leaf_size=n * leaf, leaf_writes=leaf_writes))
         assert aa.stats.defines["LEAF_SIZE"] == big.stats.defines["LEAF_SIZE"]
-        k0, wts = filters.weights(name, filters.DEFAULT_RADIUS[name], n)
-        np.testing.assert_allclose(aa.color, filters.resolve(big.color, n, k0, wts), atol=2e-6)
-        np.testing.assert_allclose(aa.alpha, filters.resolve(big.alpha, n, k0, wts), atol=2e-6)
+        radius = filters.DEFAULT_RADIUS[name]
+        np.testing.assert_allclose(aa.color, filters.resolve(big.color, n, name, radius), atol=2e-6)
+        np.testing.assert_allclose(aa.alpha, filters.resolve(big.alpha, n, name, radius), atol=2e-6)
         if name == "mitchell":
             assert aa.color.min() < 0 or aa.alpha.max() > 1 or aa.alpha.min() < 0   # the negative lobes stay
         blocks = big.z.reshape(h, n, w, n).transpose(0, 2, 1, 3).reshape(h, w, n * n)
@@ -167,7 +240,7 @@ def test_scene_keys_and_cli_flags(tmp_path):
     p = subprocess.run([sys.executable, "-m", "patchcl", "render", str(path), "-o", str(out), "--samples", "3",
                         "--filter", "lanczos", "--stats", "-q"], capture_output=True, text=True)
     assert p.returncode == 0, p.stderr
-    assert "3x3 samples a pixel, lanczos filter 8 px wide" in p.stdout
+    assert "3x3 stratified samples a pixel, lanczos filter 8 px wide" in p.stdout
     for flags, message in ((["--samples", "0"], "samples: expected an integer in 1..16"),
                            (["--filter-width", "-1"], "filter_width: expected a number of pixels"),
                            (["--filter", "sinc"], "invalid choice")):

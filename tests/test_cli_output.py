@@ -49,7 +49,7 @@ def test_python_dash_m_and_devices_list_pocl():
 
 def test_help_documents_every_option():
     """Every RenderOptions field has its flag, with the start of its doc, in render's, explain's
-    and (but for those marked bench=False: size, device, progress) bench's --help; the list comes
+    and (but for those marked bench=False: size, device, progress, samples) bench's --help; the list comes
     from the dataclass."""
     import dataclasses
     for command in ("render", "explain", "bench"):
@@ -59,7 +59,8 @@ def test_help_documents_every_option():
         fields = dataclasses.fields(patchcl.RenderOptions)
         if command == "bench":
             assert {f.name for f in fields if f.metadata.get("bench") is False} == {"width", "height", "device",
-                                                                                  "progress"}
+                                                                                  "progress", "samples"}
+            assert "--samples LIST" in text   # bench's own: a list of sample counts, interleaved
         for f in fields:
             if f.metadata.get(command) is False:
                 continue

@@ -14,8 +14,8 @@ run of this script on one machine; compare them only with each other.
 
     python tools/error_vs_time.py --samples 1,2,4,8 --size 96 --out /tmp/aa    # anti-aliasing
 
-With --samples, the sweep is the samples per pixel along each axis instead (box filter, default
-leaf size and refinement): the truth is cast at 16 x 16 samples a pixel and box-filtered into
+With --samples, the sweep is the samples per pixel along each axis instead, on the grid and
+stratified (box filter, default leaf size and refinement): the truth is cast at 16 x 16 samples a pixel and box-filtered into
 pixels (each pixel's colour the mean of its samples' shaded colours, its coverage the fraction of
 them that hit), and each setting gets the RMSE of colour and of alpha over every pixel, and of
 alpha over the edge pixels (truth coverage strictly between 0 and 1). Writes OUT_aa.csv, OUT_aa.md
@@ -108,28 +108,29 @@ def sweep_samples(scene_path, size, runs, samples, device, log):
     t_color, t_alpha = block(t.color), block(t.hit.astype(np.float64))
     edge = (t_alpha > 0) & (t_alpha < 1)
     rows = []
-    for n in samples:
-        options = patchcl.RenderOptions(width=size, height=size, samples=n, filter="box", device=device)
+    for sampler, n in [(sp, n) for sp in ("grid", "stratified") for n in samples if n > 1 or sp == "grid"]:
+        options = patchcl.RenderOptions(width=size, height=size, samples=n, sampler=sampler, filter="box",
+                                        device=device)
         result = patchcl.render(scene, options)          # warm-up (kernel builds)
         times = []
         for _ in range(runs):
             result = patchcl.render(scene, options)
             times.append(result.stats.total_ms)
         d_alpha = result.alpha.astype(np.float64) - t_alpha
-        rows.append({"scene": name, "size": size, "samples": n, "median_ms": statistics.median(times),
+        rows.append({"scene": name, "size": size, "samples": n, "sampler": sampler, "median_ms": statistics.median(times),
                      "min_ms": min(times), "color_rmse": float(np.sqrt(((result.color - t_color) ** 2).mean())),
                      "alpha_rmse": float(np.sqrt((d_alpha ** 2).mean())),
                      "edge_alpha_rmse": float(np.sqrt((d_alpha[edge] ** 2).mean())) if edge.any() else 0.0,
                      "edge_alpha_max": float(np.abs(d_alpha[edge]).max()) if edge.any() else 0.0,
                      "edge_pixels": int(edge.sum())})
         r = rows[-1]
-        log(f"  {n}x{n} samples  {r['median_ms']:8.1f} ms  colour RMSE {r['color_rmse']:.2e}  alpha RMSE "
+        log(f"  {n}x{n} {sampler:<10} {r['median_ms']:8.1f} ms  colour RMSE {r['color_rmse']:.2e}  alpha RMSE "
             f"{r['alpha_rmse']:.2e}  edge alpha RMSE {r['edge_alpha_rmse']:.2e}")
     return rows
 
 
 def markdown_samples(rows):
-    cols = [("samples", "samples/axis"), ("median_ms", "ms (median)"), ("color_rmse", "colour RMSE"),
+    cols = [("samples", "samples/axis"), ("sampler", "sampler"), ("median_ms", "ms (median)"), ("color_rmse", "colour RMSE"),
             ("alpha_rmse", "alpha RMSE"), ("edge_alpha_rmse", "edge alpha RMSE"), ("edge_alpha_max", "edge alpha max")]
     out = []
     for scene in dict.fromkeys(r["scene"] for r in rows):
@@ -154,8 +155,11 @@ def plot_samples(rows, path):
     fig, axes = plt.subplots(1, len(keys), figsize=(5 * len(keys), 4.2))
     for ax, (key, label) in zip(axes, keys):
         for k, scene in enumerate(dict.fromkeys(r["scene"] for r in rows)):
+            for sampler, style in (("grid", "o-"), ("stratified", "s--")):
+                rs = [r for r in rows if r["scene"] == scene and (r["sampler"] == sampler or r["samples"] == 1)]
+                ax.plot([r["median_ms"] for r in rs], [max(r[key], 1e-9) for r in rs], style, color=f"C{k}",
+                        label=f"{scene}, {sampler}")
             rs = [r for r in rows if r["scene"] == scene]
-            ax.plot([r["median_ms"] for r in rs], [max(r[key], 1e-9) for r in rs], "o-", color=f"C{k}", label=scene)
             for r in rs:
                 ax.annotate(f"{r['samples']}x{r['samples']}", (r["median_ms"], max(r[key], 1e-9)), fontsize=6,
                             xytext=(2, 2), textcoords="offset points")
