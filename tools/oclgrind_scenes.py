@@ -117,7 +117,7 @@ def cases():
 
 DEFAULT_CASES = ["layout", "teapot", "two-pass", "chunked", "chunked-2p", "lights", "generic", "leaf",
                  "refine", "refine-leaf", "casteljau", "catmull", "near", "near-refine", "degenerate",
-                 "degenerate-refine", "collapsed", "empty", "teapot-gpu", "chunked-gpu", "refine-gpu", "tiles"]
+                 "degenerate-refine", "collapsed", "empty", "teapot-gpu", "chunked-gpu", "refine-gpu", "tiles", "aa", "aa-gpu"]
 
 
 def lights_scene():
@@ -130,11 +130,14 @@ def lights_scene():
 # Cases run otherwise than Oclgrind's device (it counts as a CPU) gets them: name -> (case, options,
 # SORT_TILE). The -gpu ones as GPUs get them: atomic leaf writes with commit (leaf_writes 'atomic');
 # tiles: write_tiles with tiles of 4 samples (leaf boxes of at most 3), 16 of them at 16x16, so that
-# the race check sees work-items of one launch side by side.
+# the race check sees work-items of one launch side by side. aa: 2 x 2 stratified samples a pixel,
+# resolved with a filter wider than a pixel, on both leaf-writing paths.
 VARIANT_CASES = {"teapot-gpu": ("teapot", {"leaf_writes": "atomic"}, None),
                  "chunked-gpu": ("chunked", {"leaf_writes": "atomic"}, None),
                  "refine-gpu": ("refine-leaf", {"leaf_writes": "atomic"}, None),
-                 "tiles": ("refine-leaf", {}, 4)}
+                 "tiles": ("refine-leaf", {}, 4),
+                 "aa": ("refine", {"samples": 2, "filter": "mitchell"}, None),
+                 "aa-gpu": ("refine", {"samples": 2, "filter": "gaussian", "leaf_writes": "atomic"}, None)}
 
 
 def render_case(name, device=None):
