@@ -32,7 +32,7 @@ def evaluate(name, radius, d):
     d = np.asarray(d, dtype=np.float64)
     inside = np.abs(d) < radius
     if name == "box":
-        inside = np.abs(d) <= radius
+        inside = (d >= -radius) & (d < radius)   # half-open: radius 0.5 weighs exactly the own cells
         w = np.ones_like(d)
     elif name == "triangle":
         w = np.maximum(0.0, radius - np.abs(d))
@@ -69,30 +69,36 @@ def sample_jitter(i, j, axis):
     return (h >> np.uint32(8)).astype(np.float64) * 2.0**-24
 
 
-def reach(radius, n):
-    """(k0, taps): the sample offsets k = k0 .. k0 + taps - 1 from a pixel's first own sample (I =
-    n i + k) whose samples the filter can reach, wherever in its cell each sample sits."""
-    lo = int(math.floor(n * (0.5 - radius))) - 1
-    hi = int(math.ceil(n * (0.5 + radius)))
-    return lo, hi - lo + 1
+def weights(name, radius, n):
+    """(k0, w): the weights of the samples at offsets k = k0 .. k0 + len(w) - 1 from a pixel's first
+    own sample (I = n i + k), the same for every pixel: f(((k + 0.5) / n) - 0.5), the filter at
+    the samples' cell centres (stratified samples are weighed as if they sat there, so the filter
+    stays separable: one table). Offsets whose weight is 0 at both ends are left out."""
+    reach = int(math.ceil(radius * n)) + n
+    k = np.arange(-reach, reach + n)
+    w = evaluate(name, radius, (k + 0.5) / n - 0.5)
+    nz = np.flatnonzero(w != 0.0)
+    if not len(nz):
+        raise ValueError(f"filter {name} of width {2 * radius:g} reaches no sample at {n} samples per axis: "
+                         f"use a wider filter")
+    return int(k[nz[0]]), w[nz[0]:nz[-1] + 1]
 
 
-def resolve(samples, n, name, radius, jitter=False):
+def resolve(samples, n, k0, w):
     """The filtered pixels of a sample image (H n, W n, C) float: each pixel the weighted mean of the
-    samples its filter reaches inside the image, at their positions (jitter: stratified,
-    sample_jitter), weights normalised per pixel, in float64 (kernels/frame.cl: resolve)."""
+    samples its filter reaches inside the image, weights normalised per pixel (float64)."""
     sh, sw = samples.shape[:2]
     h, wd = sh // n, sw // n
-    s = samples.astype(np.float64).reshape(sh, sw, -1)
-    J, I = np.mgrid[0:sh, 0:sw]
-    px = (I + (sample_jitter(I, J, 0) if jitter else 0.5)) / n
-    py = (J + (sample_jitter(I, J, 1) if jitter else 0.5)) / n
-    k0, taps = reach(radius, n)
-    out = np.zeros((h, wd, s.shape[2]))
-    for y in range(h):
-        rows = slice(max(0, n * y + k0), min(sh, n * y + k0 + taps))
-        for x in range(wd):
-            cols = slice(max(0, n * x + k0), min(sw, n * x + k0 + taps))
-            w = evaluate(name, radius, px[rows, cols] - (x + 0.5)) * evaluate(name, radius, py[rows, cols] - (y + 0.5))
-            out[y, x] = (w[..., None] * s[rows, cols]).sum((0, 1)) / w.sum()
-    return out.reshape((h, wd) + samples.shape[2:])
+    out = np.zeros((h, wd) + samples.shape[2:])
+    norm = np.zeros((h, wd))
+    s = samples.astype(np.float64)
+    for ky, wy in enumerate(w):
+        for kx, wx in enumerate(w):
+            rows = n * np.arange(h) + k0 + ky
+            cols = n * np.arange(wd) + k0 + kx
+            ok = ((rows >= 0) & (rows < sh))[:, None] & ((cols >= 0) & (cols < sw))[None, :]
+            vals = s[np.clip(rows, 0, sh - 1)][:, np.clip(cols, 0, sw - 1)]
+            ww = wy * wx * ok
+            out += (ww.reshape(ww.shape + (1,) * (s.ndim - 2))) * vals
+            norm += ww
+    return out / norm.reshape(norm.shape + (1,) * (s.ndim - 2))

@@ -9,7 +9,6 @@ import weakref
 import numpy as np
 import pyopencl as cl
 
-from . import filters
 from .device import KernelArgs
 
 
@@ -62,15 +61,15 @@ def output_planes(renderer, defines, w, h, n=None):
 
 class Resolve:
     """kernels/frame.cl: resolve, the samples of a frame.Frame (n x n a pixel) filtered into the
-    pixels' buffers (host/filters.py: the filters, and the NumPy twin)."""
+    pixels' buffers (host/filters.py: the weights, and the NumPy twin)."""
 
-    def __init__(self, renderer, kernels, frame, pixels, n, w, h, name, radius):
+    def __init__(self, renderer, kernels, frame, pixels, n, w, h, k0, weights):
         self.queue, self.w, self.h = renderer.queue, w, h
-        k0, taps = filters.reach(radius, n)
-        samples = {"s_" + key: buf for key, buf in frame.outputs.items()}
-        self.args = KernelArgs(kernels.resolve, kind=np.int32(filters.FILTERS.index(name)), radius=np.float32(radius),
-                               k0=np.int32(k0), taps=np.int32(taps), n=np.uint32(n), width=np.uint32(w),
-                               height=np.uint32(h), **samples, **pixels)
+        self.weights = cl.Buffer(renderer.context, cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR,
+                                 hostbuf=np.ascontiguousarray(weights, dtype=np.float32))
+        samples = {"s_" + name: buf for name, buf in frame.outputs.items()}
+        self.args = KernelArgs(kernels.resolve, weights=self.weights, k0=np.int32(k0), taps=np.int32(len(weights)),
+                               n=np.uint32(n), width=np.uint32(w), height=np.uint32(h), **samples, **pixels)
 
     def enqueue(self):
         lx, ly = 16, 4

@@ -363,8 +363,9 @@ class Renderer:
         if not owned:
             events.append(("shade", shade(self, kernels["shade"], frame, scene)))
         if resolving:
-            events.append(("resolve", Resolve(self, kernels["shade"], frame, pixels_g, n, width, height,
-                                              filter_name, radius).enqueue()))
+            k0, weights = filters.weights(filter_name, radius, n)
+            events.append(("resolve", Resolve(self, kernels["shade"], frame, pixels_g, n, width, height, k0,
+                                              weights).enqueue()))
         images, read_events = read_outputs(queue, images, pixels_g)
         collect_counts(sub)
         total_ms = host_ms + 1e3 * (time.perf_counter() - t0)

@@ -51,34 +51,14 @@ __kernel void clear_frame(
 #endif
 }
 
-/* The reconstruction filter `kind` (host/filters.py: FILTERS, in order) of `radius` pixels at
-   offset d (pixels); its float64 twin is filters.evaluate. */
-inline float filter_1d(int kind, float radius, float d)
-{
-    float x = fabs(d);
-    if (kind == 0) return x <= radius ? 1.0f : 0.0f;                       /* box */
-    if (!(x < radius)) return 0.0f;
-    if (kind == 1) return radius - x;                                      /* triangle */
-    if (kind == 2) return fmax(0.0f, exp(-2.0f * x * x) - exp(-2.0f * radius * radius));  /* gaussian, alpha 2 */
-    if (kind == 5) {                                                       /* lanczos, tau 3 */
-        if (x < 1e-6f) return 1.0f;
-        float p = M_PI_F * x;
-        return sin(p) / p * (sin(p / 3.0f) / (p / 3.0f));
-    }
-    float B = kind == 3 ? 1.0f / 3.0f : 0.0f, C = kind == 3 ? 1.0f / 3.0f : 0.5f;   /* mitchell, catmull-rom */
-    x = 2.0f * x / radius;
-    if (x < 1.0f)
-        return ((12.0f - 9.0f * B - 6.0f * C) * x * x * x + (-18.0f + 12.0f * B + 6.0f * C) * x * x + (6.0f - 2.0f * B)) / 6.0f;
-    return ((-B - 6.0f * C) * x * x * x + (6.0f * B + 30.0f * C) * x * x + (-12.0f * B - 48.0f * C) * x + (8.0f * B + 24.0f * C)) / 6.0f;
-}
-
 /* Pixel (x, y) of a frame of n x n samples per pixel (samples: OUTPUT_ARGS' planes at n width x n
-   height, as the leaf writes and shade leave them): colour and alpha the mean of the samples in
-   the offsets k0 .. k0 + taps - 1 (each axis) from its first own sample, inside the image, each
-   weighted by filter_1d(dx) filter_1d(dy) at its position (shading.h: sample_jitter) and
-   normalised by those weights' sum (host/filters.py: resolve, its NumPy twin); depth the least
-   among its own n x n samples, normal and (piece, u, v) that sample's (the first in row order at
-   equal depth); +inf, 0 and (-1, 0, 0) where none is hit. Depth never blends. */
+   height, as the leaf writes and shade leave them): colour and alpha the mean of the samples its
+   filter reaches inside the image, weighted by weights[kx] weights[ky] for the sample at
+   (n x + k0 + kx, n y + k0 + ky) (the filter at the samples' cell centres: stratified samples are
+   weighed as if they sat there) and normalised by those weights' sum (host/filters.py: weights,
+   resolve, its NumPy twin); depth the least among its own n x n samples, normal and (piece, u, v)
+   that sample's (the first in row order at equal depth); +inf, 0 and (-1, 0, 0) where none is hit.
+   Depth never blends. */
 __kernel void resolve(
     __global const float* s_color, __global const float* s_alpha, __global const float* s_depth,
 #if AOV_NORMAL
@@ -87,7 +67,7 @@ __kernel void resolve(
 #if AOV_UV
     __global const float* s_patch_uv,
 #endif
-    int kind, float radius, int k0, int taps,         /* the filter, the sample offsets it reaches */
+    __global const float* weights, int k0, int taps,  /* the filter's weights at offsets k0 .. k0 + taps - 1 */
     uint n, uint width, uint height,                  /* samples per axis; the image in pixels */
     OUTPUT_ARGS)                                      /* out: the pixels */
 {
@@ -95,19 +75,16 @@ __kernel void resolve(
     if (x >= width || y >= height) return;
     const frame_outputs o = OUTPUTS_FROM_ARGS;
     int sw = (int)(n * width), sh = (int)(n * height);
-    float inv = 1.0f / (float)n, cx = (float)x + 0.5f, cy = (float)y + 0.5f;
     float3 c = (float3)(0.0f);
     float a = 0.0f, wsum = 0.0f;
     for (int ky = 0; ky < taps; ++ky) {
         int sy = (int)(n * y) + k0 + ky;
         if (sy < 0 || sy >= sh) continue;
+        float wy = weights[ky];
         for (int kx = 0; kx < taps; ++kx) {
             int sx = (int)(n * x) + k0 + kx;
             if (sx < 0 || sx >= sw) continue;
-            float dx = ((float)sx + sample_jitter((uint)sx, (uint)sy, 0u)) * inv - cx;
-            float dy = ((float)sy + sample_jitter((uint)sx, (uint)sy, 1u)) * inv - cy;
-            float w = filter_1d(kind, radius, dx) * filter_1d(kind, radius, dy);
-            if (w == 0.0f) continue;
+            float w = wy * weights[kx];
             uint s = (uint)(sy * sw + sx);
             c += w * vload3(s, s_color);
             a += w * s_alpha[s];

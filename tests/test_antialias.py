@@ -7,7 +7,8 @@ outputs' conventions (depth, normal and (u, v) from the pixel's nearest own samp
   columns a straight edge crosses miscounts its strip by less than one sample).
 - A constant image stays constant under every filter, at every pixel up to the image's edges
   (weights normalised per pixel), on the grid and stratified; every filter weighs the pixel's own
-  samples; the resolve kernel against its NumPy twin on random planes, on the grid and jittered.
+  samples; the resolve kernel against its NumPy twin on random planes, and the jitter against its
+  twin.
 - Stratified frames are the same run to run and on both leaf-writing paths.
 - n x n samples of a W x H frame with leaves of t pixels are the samples of the 1-sample frame of
   nW x nH with leaves of n t samples: the resolved
@@ -110,26 +111,32 @@ def test_a_constant_image_stays_constant_under_every_filter(name):
 
 
 @pytest.mark.parametrize("name", filters.FILTERS)
-def test_filters_weigh_the_own_samples_and_reach_covers_the_support(name):
-    """Each filter at its default radius gives every own sample of a pixel a positive weight,
-    wherever in its cell it sits, is symmetric, and is 0 beyond the offsets filters.reach lists."""
-    r = filters.DEFAULT_RADIUS[name]
+def test_filter_weights_reach_the_own_samples(name):
+    """The weights of each filter at its default radius: those of a pixel's own samples (k in 0..n-1)
+    are positive, and the table is symmetric about the pixel's centre."""
     for n in (1, 2, 4):
-        own = (np.arange(n)[:, None] + np.linspace(0, 1, 9, endpoint=False)[None, :]) / n - 0.5
-        assert (filters.evaluate(name, r, own) > 0).all()
-        d = np.linspace(-r - 1, r + 1, 101)
-        np.testing.assert_allclose(filters.evaluate(name, r, d), filters.evaluate(name, r, -d), atol=1e-12)
-        k0, taps = filters.reach(r, n)
-        outside = np.concatenate([np.arange(k0 - 3 * n, k0), np.arange(k0 + taps, k0 + taps + 3 * n)])
-        pos = (outside[:, None] + np.linspace(0, 1, 9, endpoint=False)[None, :]) / n - 0.5
-        assert (filters.evaluate(name, r, pos) == 0).all()
+        k0, w = filters.weights(name, filters.DEFAULT_RADIUS[name], n)
+        own = w[-k0:-k0 + n]
+        assert (own > 0).all()
+        np.testing.assert_allclose(w, w[::-1], atol=1e-12)
+        assert k0 + len(w) - 1 == -k0 + n - 1
 
 
-@pytest.mark.parametrize("jitter", [False, True])
-def test_resolve_kernel_matches_its_numpy_twin(jitter):
+_JITTER_HARNESS = """
+__kernel void jitter_stage(uint w, __global float* out)
+{
+    uint i = get_global_id(0), j = get_global_id(1);
+    out[2 * (j * w + i)] = sample_jitter(i, j, 0u);
+    out[2 * (j * w + i) + 1] = sample_jitter(i, j, 1u);
+}
+"""
+
+
+def test_resolve_kernel_and_jitter_match_their_numpy_twins():
     """frame.cl's resolve on random sample planes (colour in [-1, 2], alpha in [0, 1], depth with
     misses) against filters.resolve, every filter, odd sizes: colour and alpha within 2e-6 (float32
-    weights), depth and the nearest sample's normal and (piece, u, v) exactly."""
+    weights), depth and the nearest sample's normal and (piece, u, v) exactly; and shading.h's
+    sample_jitter against filters.sample_jitter, bit for bit."""
     import pyopencl as cl
     from patchcl import device as devmod
     from patchcl.device import KernelArgs
@@ -145,23 +152,24 @@ def test_resolve_kernel_matches_its_numpy_twin(jitter):
     queue = cl.CommandQueue(ctx)
     scene = patchcl.scene_from_dict({"camera": {"eye": [0, -5, 0], "look_at": [0, 0, 0]}, "objects": []})
     defines = devmod.kernel_defines(scene, patchcl.RenderOptions(aovs=("normal", "uv")), True,
-                                    **devmod.device_traits(dev), samples=n, jitter=jitter)
-    prog = devmod.build_program(ctx, "shade", defines)
+                                    **devmod.device_traits(dev), samples=n, jitter=True)
+    prog = cl.Program(ctx, devmod.program_source("shade") + _JITTER_HARNESS).build(
+        options=devmod.build_options("shade", defines))
     mf = cl.mem_flags
     s_bufs = {"s_" + k: cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=v) for k, v in planes.items()}
     for name in filters.FILTERS:
         radius = filters.DEFAULT_RADIUS[name]
         out = {k: np.empty((h, w) + v.shape[2:], np.float32) for k, v in planes.items()}
         o_bufs = {k: cl.Buffer(ctx, mf.WRITE_ONLY, v.nbytes) for k, v in out.items()}
-        k0, taps = filters.reach(radius, n)
-        args = KernelArgs(cl.Kernel(prog, "resolve"), kind=np.int32(filters.FILTERS.index(name)),
-                          radius=np.float32(radius), k0=np.int32(k0), taps=np.int32(taps), n=np.uint32(n),
-                          width=np.uint32(w), height=np.uint32(h), **s_bufs, **o_bufs)
+        k0, wts = filters.weights(name, radius, n)
+        wbuf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=wts.astype(np.float32))
+        args = KernelArgs(cl.Kernel(prog, "resolve"), weights=wbuf, k0=np.int32(k0), taps=np.int32(len(wts)),
+                          n=np.uint32(n), width=np.uint32(w), height=np.uint32(h), **s_bufs, **o_bufs)
         cl.enqueue_nd_range_kernel(queue, args.kernel, (16, 8), None)
         for k in out:
             cl.enqueue_copy(queue, out[k], o_bufs[k])
         for k in ("color", "alpha"):
-            np.testing.assert_allclose(out[k], filters.resolve(planes[k], n, name, radius, jitter), atol=2e-6,
+            np.testing.assert_allclose(out[k], filters.resolve(planes[k], n, k0, wts), atol=2e-6,
                                        err_msg=f"{name} {k}")
         blocks = planes["depth"].reshape(h, n, w, n).transpose(0, 2, 1, 3).reshape(h, w, n * n)
         assert np.array_equal(out["depth"], blocks.min(-1))
@@ -172,6 +180,15 @@ def test_resolve_kernel_matches_its_numpy_twin(jitter):
         assert np.array_equal(out["normal"][hit], planes["normal"][rows, cols][hit])
         assert np.array_equal(out["patch_uv"][hit], planes["patch_uv"][rows, cols][hit])
         assert (out["patch_uv"][~hit] == [-1, 0, 0]).all()
+    gw, gh = 300, 7
+    jit = np.empty((gh, gw, 2), np.float32)
+    jbuf = cl.Buffer(ctx, mf.WRITE_ONLY, jit.nbytes)
+    cl.Kernel(prog, "jitter_stage")(queue, (gw, gh), None, np.uint32(gw), jbuf)
+    cl.enqueue_copy(queue, jit, jbuf)
+    J, I = np.mgrid[0:gh, 0:gw]
+    assert np.array_equal(jit[..., 0], filters.sample_jitter(I, J, 0).astype(np.float32))
+    assert np.array_equal(jit[..., 1], filters.sample_jitter(I, J, 1).astype(np.float32))
+    assert 0.4 < jit.mean() < 0.6 and jit.min() >= 0 and jit.max() < 1
 
 
 def test_stratified_frames_repeat_and_agree_on_both_paths(teapot):
@@ -197,9 +214,9 @@ def test_samples_resolve_as_the_numpy_twin_of_the_same_samples_as_pixels(teapot,
         big = patchcl.render(teapot, patchcl.RenderOptions(width=n * w, height=n * h, aovs=("normal", "uv"),
                                                            leaf_size=n * leaf, leaf_writes=leaf_writes))
         assert aa.stats.defines["LEAF_SIZE"] == big.stats.defines["LEAF_SIZE"]
-        radius = filters.DEFAULT_RADIUS[name]
-        np.testing.assert_allclose(aa.color, filters.resolve(big.color, n, name, radius), atol=2e-6)
-        np.testing.assert_allclose(aa.alpha, filters.resolve(big.alpha, n, name, radius), atol=2e-6)
+        k0, wts = filters.weights(name, filters.DEFAULT_RADIUS[name], n)
+        np.testing.assert_allclose(aa.color, filters.resolve(big.color, n, k0, wts), atol=2e-6)
+        np.testing.assert_allclose(aa.alpha, filters.resolve(big.alpha, n, k0, wts), atol=2e-6)
         if name == "mitchell":
             assert aa.color.min() < 0 or aa.alpha.max() > 1 or aa.alpha.min() < 0   # the negative lobes stay
         blocks = big.z.reshape(h, n, w, n).transpose(0, 2, 1, 3).reshape(h, w, n * n)
