@@ -31,8 +31,9 @@ def build_parser():
                    help="print per-stage device times and subdivision statistics")
     r.add_argument("-q", "--quiet", action="store_true", help="print nothing but warnings and errors")
     r.add_argument("--verify", action="store_true",
-                   help="also cast the exact float64 ray-traced truth at the same camera (patchcl.truth) "
-                        "and print the measured error of the render against it (patchcl.metrics)")
+                   help="also cast the exact float64 ray-traced truth at the same camera and sample "
+                        "positions (patchcl.truth; with --samples, resolved by the same filter) and print the "
+                        "measured error of the render against it (patchcl.metrics)")
     r.add_argument("--verify-max-seconds", type=float, default=300.0, metavar="SECONDS",
                    help="refuse --verify when the truth is estimated to take longer than this (default: 300)")
     add_flags(r, "render")
@@ -82,21 +83,18 @@ def _render(args):
     written_aovs = options.aovs
     if args.verify:
         from . import truth
-        n, _, name, _, resolving = sampling(scene, options)
-        if resolving:
-            raise ValueError(f"--verify: compares one sample a pixel, at its centre, with the float64 truth; this "
-                             f"render has {n}x{n} samples a pixel and the {name} filter: verify with --samples 1 "
-                             f"--filter box")
-        if w * h > VERIFY_MAX_SAMPLES:
+        n, jitter, name, radius, resolving = sampling(scene, options)
+        if w * h * n * n > VERIFY_MAX_SAMPLES:
             raise ValueError(f"--verify: the float64 truth casts at most {VERIFY_MAX_SAMPLES} samples "
-                             f"(4096x4096); {w}x{h} is {w * h}: verify at a smaller --width/--height")
+                             f"(4096x4096); {w}x{h}" + (f" at {n}x{n} samples a pixel" if n > 1 else "")
+                             + f" is {w * h * n * n}: verify at a smaller --width/--height")
         options = dataclasses.replace(options, aovs=tuple(dict.fromkeys(written_aovs + ("normal", "uv"))))
     # The frame and the host memory of the whole command, checked before anything large is allocated.
     extra = (memory.write_bytes(w, h, kind, len(written_aovs) if kind == "float" else 0)
-             + (memory.TRUTH_BYTES * w * h if args.verify else 0))
+             + (memory.TRUTH_BYTES * w * h * n * n if args.verify else 0))
     check_frame(scene, options, select_device(options.device), extra, args.output)
     if args.verify:
-        estimate = truth.estimate_seconds(scene, w, h)
+        estimate = truth.estimate_seconds(scene, n * w, n * h)
         if not estimate <= args.verify_max_seconds:
             raise ValueError(f"--verify: the float64 truth at {w}x{h} would take about {estimate:.0f} s here, "
                              f"more than --verify-max-seconds {args.verify_max_seconds:g}; verify at a "
@@ -110,8 +108,14 @@ def _render(args):
         from .metrics import compare, format_metrics
         if not args.quiet:
             print(f"patchcl: casting the truth at {w}x{h} (about {estimate:.0f} s)", file=sys.stderr)
-        t = truth.cast(scene, w, h, progress=not args.quiet)
-        print(format_metrics(compare(result, t, scene.patches, result.view)))
+        t = truth.cast(scene, w, h, n, progress=not args.quiet, jitter=jitter)
+        if resolving:
+            from . import filters
+            from .metrics import compare_resolved, format_resolved
+            k0, weights = filters.weights(name, radius, n)
+            print(format_resolved(compare_resolved(result, t, n, k0, weights)))
+        else:
+            print(format_metrics(compare(result, t, scene.patches, result.view)))
     if not args.quiet:
         s = result.stats
         print(f"wrote {args.output} ({s.width}x{s.height}, {s.patches} patches, {s.total_ms:.0f} ms on "

@@ -225,3 +225,52 @@ def format_metrics(m):
     if t:
         lines.append("time         " + ", ".join(t))
     return "\n".join(lines)
+
+
+def compare_resolved(render, truth, n, k0, weights):
+    """Metrics of a render of n x n samples a pixel against the truth cast at the same sample
+    positions (truth.cast with samples_per_axis n and the render's jitter), both resolved the same
+    way: colour and alpha by the filter's weights (filters.resolve), depth the least of each
+    pixel's own samples, its normal and patch from that sample."""
+    from .filters import resolve
+    hit = np.asarray(truth.hit, dtype=np.float64)
+    color = resolve(np.asarray(truth.color), n, k0, weights)
+    alpha = resolve(hit, n, k0, weights)
+    h, w = alpha.shape
+    blocks = lambda a: a.reshape(h, n, w, n, *a.shape[2:]).swapaxes(1, 2).reshape(h, w, n * n, *a.shape[2:])
+    zb = blocks(np.asarray(truth.z, dtype=np.float64))
+    first = np.argmin(zb, -1)
+    z = np.take_along_axis(zb, first[..., None], -1)[..., 0]
+    normal = np.take_along_axis(blocks(np.asarray(truth.normal)), first[..., None, None], 2)[:, :, 0]
+    patch = np.take_along_axis(blocks(np.asarray(truth.patch)), first[..., None], -1)[..., 0]
+    both = np.isfinite(z) & np.isfinite(render.z)
+    d_alpha = np.asarray(render.alpha, dtype=np.float64) - alpha
+    d_color = np.asarray(render.color, dtype=np.float64) - color
+    edge = (alpha > 0) & (alpha < 1)
+    out = {"pixels": int(alpha.size), "samples_per_axis": n, "edge_pixels": int(edge.sum()),
+           "alpha": {"rms": float(np.sqrt((d_alpha ** 2).mean())), "max_abs": float(np.abs(d_alpha).max()),
+                     "edge_rms": float(np.sqrt((d_alpha[edge] ** 2).mean())) if edge.any() else 0.0},
+           "color": {"rms": float(np.sqrt((d_color ** 2).mean())), "max_abs": float(np.abs(d_color).max())},
+           "depth_rel": _stats(np.abs(np.asarray(render.z, dtype=np.float64)[both] - z[both]) / z[both]),
+           "hit_ours": int(np.isfinite(render.z).sum()), "hit_truth": int(np.isfinite(z).sum()),
+           "normal_deg": None, "patch_mismatch": None, "truth_seconds": getattr(truth, "seconds", None)}
+    if render.normal is not None:
+        out["normal_deg"] = _stats(_angles_deg(np.asarray(render.normal)[both], normal[both]))
+    if render.patch is not None:
+        out["patch_mismatch"] = int((np.asarray(render.patch)[both] != patch[both]).sum())
+    return out
+
+
+def format_resolved(m):
+    """A compact text block of the metrics returned by `compare_resolved`."""
+    a, c = m["alpha"], m["color"]
+    lines = [f"pixels       {m['pixels']}, {m['samples_per_axis']}x{m['samples_per_axis']} samples each, against "
+             f"the truth at the same sample positions, resolved alike; {m['edge_pixels']} edge pixels",
+             f"alpha        rms {a['rms']:.3g}, max abs {a['max_abs']:.3g}, edge rms {a['edge_rms']:.3g}",
+             f"colour       rms {c['rms']:.3g}, max abs {c['max_abs']:.3g}",
+             f"nearest hit  ours {m['hit_ours']} px, truth {m['hit_truth']}; depth rel {_fmt_stats(m['depth_rel'])}",
+             f"normal       {_fmt_stats(m['normal_deg'], ' deg')}"
+             + (f"; patch differs at {m['patch_mismatch']} px" if m["patch_mismatch"] is not None else "")]
+    if m.get("truth_seconds") is not None:
+        lines.append(f"time         truth {m['truth_seconds']:.3g} s")
+    return "\n".join(lines)

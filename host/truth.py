@@ -409,14 +409,19 @@ def _grid(width, height):
     return i, j
 
 
-def cast(scene, width=None, height=None, samples_per_axis=1, progress=False):
+def cast(scene, width=None, height=None, samples_per_axis=1, progress=False, jitter=False):
     """Exact primary-ray cast of scene at width x height pixels (default the scene's), n x n
     samples per pixel (n = samples_per_axis): the arrays are (H n, W n), sample (a, b) of pixel
-    (i, j) at [j n + b, i n + a], which is a cast of the n-times-larger image with the same camera."""
+    (i, j) at [j n + b, i n + a], which is a cast of the n-times-larger image with the same camera;
+    jitter: at the stratified samples' positions (filters.sample_jitter), as the render's."""
     t0 = time.perf_counter()
     n = int(samples_per_axis)
     w, h = (width or scene.width) * n, (height or scene.height) * n
     sx, sy = _grid(w, h)
+    if jitter:
+        from .filters import sample_jitter
+        J, I = np.mgrid[0:h, 0:w]
+        sx, sy = I + sample_jitter(I, J, 0), J + sample_jitter(I, J, 1)
     r = cast_points(scene, w, h, sx, sy, progress=progress)
     return Truth(hit=r["hit"], z=r["z"], patch=r["patch"], uv=r["uv"], normal=r["normal"],
                  color=r["color"], seconds=time.perf_counter() - t0)

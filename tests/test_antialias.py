@@ -264,3 +264,24 @@ def test_scene_keys_and_cli_flags(tmp_path):
         p = subprocess.run([sys.executable, "-m", "patchcl", "render", str(path), "-o", str(out), *flags],
                            capture_output=True, text=True)
         assert p.returncode == 2 and message in p.stderr and "Traceback" not in p.stderr, (flags, p.stderr)
+
+
+def test_verify_with_samples_casts_the_truth_at_the_same_positions(teapot, tmp_path):
+    """The truth cast at the render's own sample positions (stratified: the same jitter) and resolved
+    alike: the frames agree to float32 rounding but for samples within Newton's tolerance of a
+    silhouette (here none or one: alpha within 1/4 of a pixel's coverage at most); the CLI prints it."""
+    from patchcl import metrics, truth
+    n, name = 2, "mitchell"
+    r = patchcl.render(teapot, patchcl.RenderOptions(width=32, height=32, samples=n, filter=name,
+                                                     aovs=("normal", "uv")))
+    assert r.stats.sampler == "stratified"
+    t = truth.cast(teapot, 32, 32, n, jitter=True)
+    k0, wts = filters.weights(name, filters.DEFAULT_RADIUS[name], n)
+    m = metrics.compare_resolved(r, t, n, k0, wts)
+    assert m["alpha"]["rms"] < 2e-3 and m["color"]["rms"] < 2e-3, m
+    assert m["depth_rel"]["p99"] < 1e-5 and m["normal_deg"]["p99"] < 0.01 and m["patch_mismatch"] <= 1
+    p = subprocess.run([sys.executable, "-m", "patchcl", "render", str(TEAPOT), "-o", str(tmp_path / "v.png"),
+                        "--width", "24", "--height", "24", "--samples", "2", "--verify", "-q"],
+                       capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr
+    assert "against the truth at the same sample positions" in p.stdout and "alpha        rms" in p.stdout
