@@ -285,3 +285,11 @@ def test_verify_with_samples_casts_the_truth_at_the_same_positions(teapot, tmp_p
                        capture_output=True, text=True)
     assert p.returncode == 0, p.stderr
     assert "against the truth at the same sample positions" in p.stdout and "alpha        rms" in p.stdout
+
+
+def test_a_sample_grid_beyond_the_device_is_refused_naming_samples(teapot):
+    """Frame buffers of 2048x2048 at 16x16 samples a pixel (1 G samples) exceed the device's share:
+    refused before anything is allocated, the message naming the samples and the sizes."""
+    with pytest.raises(patchcl.RenderError, match=r"samples: a 2048x2048 image of 16x16 samples a pixel needs "
+                                                  r"[0-9.]+ GiB of frame buffers"):
+        patchcl.render(teapot, patchcl.RenderOptions(width=2048, height=2048, samples=16))
