@@ -130,27 +130,40 @@ def sweep_samples(scene_path, size, runs, samples, device, log):
 
 
 def markdown_samples(rows):
-    cols = [("samples", "samples/axis"), ("sampler", "sampler"), ("median_ms", "ms (median)"), ("color_rmse", "colour RMSE"),
-            ("alpha_rmse", "alpha RMSE"), ("edge_alpha_rmse", "edge alpha RMSE"), ("edge_alpha_max", "edge alpha max")]
+    cols = [("samples", "samples/axis"), ("sampler", "sampler"), ("median_ms", "ms (median)"),
+            ("color_rmse", "colour RMSE"), ("alpha_rmse", "alpha RMSE"), ("edge_alpha_rmse", "edge alpha RMSE"),
+            ("edge_alpha_max", "edge alpha max")]
+    return _tables(rows, cols, lambda r: f"{r['scene']}, {r['size']}x{r['size']}, against {TRUTH_SAMPLES}x"
+                                         f"{TRUTH_SAMPLES} box-filtered truth ({r['edge_pixels']} edge pixels)")
+
+
+def _tables(rows, cols, title):
+    """One Markdown table per scene: `cols` [(key, header)], each headed by title(first row)."""
     out = []
     for scene in dict.fromkeys(r["scene"] for r in rows):
         rs = [r for r in rows if r["scene"] == scene]
-        out += [f"### {scene}, {rs[0]['size']}x{rs[0]['size']}, against {TRUTH_SAMPLES}x{TRUTH_SAMPLES} box-filtered "
-                f"truth ({rs[0]['edge_pixels']} edge pixels)", "",
-                "| " + " | ".join(h for _, h in cols) + " |", "|" + "---|" * len(cols)]
+        out += [f"### {title(rs[0])}", "", "| " + " | ".join(h for _, h in cols) + " |", "|" + "---|" * len(cols)]
         for r in rs:
-            out.append("| " + " | ".join(_fmt(r[k]) for k, _ in cols) + " |")
+            out.append("| " + " | ".join(_fmt(r.get(k, "")) for k, _ in cols) + " |")
         out.append("")
     return "\n".join(out)
 
 
-def plot_samples(rows, path):
+def _pyplot():
+    """matplotlib.pyplot on the Agg backend, or None where matplotlib is not installed."""
     try:
         import matplotlib
     except ImportError:
-        return False
+        return None
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    return plt
+
+
+def plot_samples(rows, path):
+    plt = _pyplot()
+    if plt is None:
+        return False
     keys = [("color_rmse", "colour RMSE"), ("alpha_rmse", "alpha RMSE"), ("edge_alpha_rmse", "edge alpha RMSE")]
     fig, axes = plt.subplots(1, len(keys), figsize=(5 * len(keys), 4.2))
     for ax, (key, label) in zip(axes, keys):
@@ -185,25 +198,15 @@ def markdown(rows):
             ("ours_only_sil", "ours-only sil"), ("truth_only_sil", "truth-only sil"),
             ("ours_only_int", "ours-only int"), ("truth_only_int", "truth-only int"),
             ("psnr_db", "PSNR dB"), ("pareto", "Pareto")]
-    out = []
-    for scene in dict.fromkeys(r["scene"] for r in rows):
-        rs = [r for r in rows if r["scene"] == scene]
-        out += [f"### {scene}, {rs[0]['size']}x{rs[0]['size']} ({rs[0]['silhouette_px']} silhouette-adjacent px)", "",
-                "| " + " | ".join(h for _, h in cols) + " |", "|" + "---|" * len(cols)]
-        for r in rs:
-            out.append("| " + " | ".join(_fmt(r.get(k, "")) for k, _ in cols) + " |")
-        out.append("")
-    return "\n".join(out)
+    return _tables(rows, cols, lambda r: f"{r['scene']}, {r['size']}x{r['size']} ({r['silhouette_px']} "
+                                         f"silhouette-adjacent px)")
 
 
 def plot(rows, path):
     """Writes the plot; False (and no file) where matplotlib is not installed."""
-    try:
-        import matplotlib
-    except ImportError:
+    plt = _pyplot()
+    if plt is None:
         return False
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     fig, axes = plt.subplots(1, len(PLOTTED), figsize=(5 * len(PLOTTED), 4.2))
     for ax, (key, label) in zip(axes, PLOTTED):
         for k, scene in enumerate(dict.fromkeys(r["scene"] for r in rows)):
@@ -223,6 +226,13 @@ def plot(rows, path):
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     return True
+
+
+def _write_csv(path, rows):
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
 
 
 def main(argv=None):
@@ -257,10 +267,7 @@ def main(argv=None):
         for path in args.scenes:
             rows += sweep_samples(path, args.size, args.runs, samples, args.device, log)
         out = Path(str(args.out) + "_aa")
-        with open(out.with_suffix(".csv"), "w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=list(rows[0]))
-            w.writeheader()
-            w.writerows(rows)
+        _write_csv(out.with_suffix(".csv"), rows)
         out.with_suffix(".md").write_text(markdown_samples(rows) + "\n")
         plotted = plot_samples(rows, out.with_suffix(".png"))
         print(markdown_samples(rows))
@@ -275,10 +282,7 @@ def main(argv=None):
         for k, r in enumerate(rs):
             r["pareto"] = "yes" if k in front else ""
     out = Path(args.out)
-    with open(out.with_suffix(".csv"), "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
+    _write_csv(out.with_suffix(".csv"), rows)
     out.with_suffix(".md").write_text(markdown(rows) + "\n")
     plotted = plot(rows, out.with_suffix(".png"))
     print(markdown(rows))
