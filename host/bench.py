@@ -234,10 +234,9 @@ def bench_device(scene, spec, args, base):
         entry = summarise(stats["primary"])
         entry["specialise"] = primary.specialise
         entry["samples"] = stats["primary"][-1].samples
-        entry["samples_compare"] = [
-            {"samples": n, "total_ms_median": summarise(stats[f"samples {n}"])["total_ms"]["median"],
-             "ratio_median": summarise(stats[f"samples {n}"])["total_ms"]["median"] / entry["total_ms"]["median"]}
-            for n in samples[1:]]
+        medians = {n: summarise(stats[f"samples {n}"])["total_ms"]["median"] for n in samples[1:]}
+        entry["samples_compare"] = [{"samples": n, "total_ms_median": m, "ratio_median": m / entry["total_ms"]["median"]}
+                                    for n, m in medians.items()]
         if args.specialise_compare:
             g = summarise(stats["generic"])
             entry["generic"] = {"total_ms": g["total_ms"], "stages": g["stages"],

@@ -81,9 +81,9 @@ def _render(args):
     scene = load_scene(args.scene)
     w, h = options.width or scene.width, options.height or scene.height
     written_aovs = options.aovs
+    n, jitter, name, radius, resolving = sampling(scene, options)
     if args.verify:
         from . import truth
-        n, jitter, name, radius, resolving = sampling(scene, options)
         if w * h * n * n > VERIFY_MAX_SAMPLES:
             raise ValueError(f"--verify: the float64 truth casts at most {VERIFY_MAX_SAMPLES} samples "
                              f"(4096x4096); {w}x{h}" + (f" at {n}x{n} samples a pixel" if n > 1 else "")

@@ -66,6 +66,7 @@ import numpy as np
 import OpenImageIO as oiio
 
 from .bezier import bernstein
+from .filters import resolve
 
 DEPTH_JUMP = 0.05   # relative depth step between 4-neighbours that makes an occluding contour
 PSNR_PEAK = 1.0     # the peak of PSNR: linear colour with white = 1
@@ -232,7 +233,6 @@ def compare_resolved(render, truth, n, k0, weights):
     positions (truth.cast with samples_per_axis n and the render's jitter), both resolved the same
     way: colour and alpha by the filter's weights (filters.resolve), depth the least of each
     pixel's own samples, its normal and patch from that sample."""
-    from .filters import resolve
     hit = np.asarray(truth.hit, dtype=np.float64)
     color = resolve(np.asarray(truth.color), n, k0, weights)
     alpha = resolve(hit, n, k0, weights)

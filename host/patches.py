@@ -64,11 +64,6 @@ class Pieces:
     unresolved: int = 0  # pieces in front of the eye that float32 cannot resolve and float64 cannot split
     worst_ratio: float = 0.0  # the largest such piece's max(|X|, |Y|) / W, in samples
 
-    @property
-    def identity(self):
-        """True where the pieces are the scene's patches, unchanged and in order."""
-        return self.levels == 0 and self.culled == 0
-
 
 def _halves(ctrl, along_u):
     """de Casteljau at 1/2 in float64: the two halves of each net (N, 4, 4, 3) along u or v."""

@@ -371,13 +371,13 @@ class Renderer:
         total_ms = host_ms + 1e3 * (time.perf_counter() - t0)
         self.release(KEEP_BUFFER_BYTES)
 
-        stage_ms, launches, first, last = {}, {}, None, None
+        stage_ms, launches, first, last = {}, {}, math.inf, 0
         for stage, ev in events + sub.events + read_events:
             # get_profiling_info, not ev.profile.*: a tenth of the host time for the frame's 20-odd events
             start, end = ev.get_profiling_info(PROFILE_START), ev.get_profiling_info(PROFILE_END)
             stage_ms[stage] = stage_ms.get(stage, 0.0) + 1e-6 * (end - start)
             launches[stage] = launches.get(stage, 0) + 1
-            first, last = min(start, first or start), max(end, last or end)
+            first, last = min(start, first), max(end, last)
         stats = RenderStats(
             device=devmod.describe(dev), width=width, height=height, patches=len(scene.patches),
             pieces=len(clip_np), pieces_culled=pieces.culled,

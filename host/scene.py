@@ -32,6 +32,9 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from .filters import FILTERS
+from .options import MAX_FILTER_WIDTH, MAX_SAMPLES, SAMPLERS
+
 __all__ = [
     "SceneError",
     "SceneWarning",
@@ -472,8 +475,6 @@ class _SceneReader:
         )
 
     def image(self, value: Any) -> tuple:
-        from .filters import FILTERS
-        from .options import MAX_FILTER_WIDTH, MAX_SAMPLES, SAMPLERS
         f = self.fields(value, "image", _IMAGE_KEYS)
         width = _integer(f.get("width", 512), "image.width", lo=1)
         height = _integer(f.get("height", 512), "image.height", lo=1)

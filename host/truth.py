@@ -49,6 +49,7 @@ import numpy as np
 
 from .bezier import bernstein, bernstein_d
 from .camera import make_view
+from .filters import sample_jitter
 from .reference import shade
 
 BOX_PX = 4.0            # bucketing: largest screen box side of a region
@@ -419,7 +420,6 @@ def cast(scene, width=None, height=None, samples_per_axis=1, progress=False, jit
     w, h = (width or scene.width) * n, (height or scene.height) * n
     sx, sy = _grid(w, h)
     if jitter:
-        from .filters import sample_jitter
         J, I = np.mgrid[0:h, 0:w]
         sx, sy = I + sample_jitter(I, J, 0), J + sample_jitter(I, J, 1)
     r = cast_points(scene, w, h, sx, sy, progress=progress)

@@ -12,18 +12,30 @@
 #include "records.h"
 #include "zbuffer.h"
 
+/* Leaf first + i of the chunk: its slots, or NULL where it wrote none (or i is past the chunk);
+   its item and z-buffer payload. */
+inline __global const leaf_slot* chunk_leaf(__global const leaf_record* leaves, __global const ulong* tile_keys,
+                                            uint first, uint count, __global const leaf_slot* slots, uint i,
+                                            work_item* it, uint* payload)
+{
+    if (i >= count) return 0;
+    __global const leaf_slot* mine = slots + (size_t)LEAF_SAMPLES * i;
+    if (mine->sample == NO_SAMPLE) return 0;
+    *it = leaves[(uint)tile_keys[first + i]].item;
+    *payload = item_hash(it->patch, it->u0, it->v0, it->levels);
+    return mine;
+}
+
 /* Two-pass z-buffer only: the least payload among the leaves at the sample's depth. */
 __kernel void payload_min(
     __global const leaf_record* leaves, __global const ulong* tile_keys, uint first, uint count,
     __global const leaf_slot* slots,
     __global ulong* zbuf)
 {
-    uint i = get_global_id(0);
-    if (i >= count) return;
-    __global const leaf_slot* mine = slots + (size_t)LEAF_SAMPLES * i;
-    if (mine->sample == NO_SAMPLE) return;
-    work_item it = leaves[(uint)tile_keys[first + i]].item;
-    uint payload = item_hash(it.patch, it.u0, it.v0, it.levels);
+    work_item it;
+    uint payload;
+    __global const leaf_slot* mine = chunk_leaf(leaves, tile_keys, first, count, slots, get_global_id(0), &it, &payload);
+    if (!mine) return;
     __global uint* words = (__global uint*)zbuf;
     for (uint k = 0; k < LEAF_SAMPLES && mine[k].sample != NO_SAMPLE; ++k)
         if (words[2 * mine[k].sample + 1] == mine[k].depth_bits)
@@ -38,12 +50,10 @@ __kernel void commit(
     __global const ulong* zbuf,                               /* in: keys after the chunk */
     __global hit_record* zrec)                                /* out: record of each sample's winner */
 {
-    uint i = get_global_id(0);
-    if (i >= count) return;
-    __global const leaf_slot* mine = slots + (size_t)LEAF_SAMPLES * i;
-    if (mine->sample == NO_SAMPLE) return;
-    work_item it = leaves[(uint)tile_keys[first + i]].item;
-    uint payload = item_hash(it.patch, it.u0, it.v0, it.levels);
+    work_item it;
+    uint payload;
+    __global const leaf_slot* mine = chunk_leaf(leaves, tile_keys, first, count, slots, get_global_id(0), &it, &payload);
+    if (!mine) return;
     item_rect rect = rect_of(it);
     for (uint k = 0; k < LEAF_SAMPLES && mine[k].sample != NO_SAMPLE; ++k) {
         leaf_slot slot = mine[k];

@@ -86,7 +86,7 @@ inline lane_mask world_normal8(const float du[3][12], const float dv[3][12], lan
 inline float sample_offset(sample_box box, int col, int row, uint axis)
 {
 #if JITTER
-    return (float)(axis ? row : col) + (sample_jitter((uint)(box.i0 + col), (uint)(box.j0 + row), axis) - 0.5f);
+    return (float)(axis ? row : col) + sample_jitter((uint)(box.i0 + col), (uint)(box.j0 + row), axis) - 0.5f;
 #else
     return (float)(axis ? row : col);
 #endif

@@ -97,8 +97,7 @@ def _frames(renderer, scene, opts, n):
 def _summary(s):
     stages = sorted({k for x in s for k in x.stage_ms if k not in ("upload", "readback")})
     return {"median_ms": _median([x.total_ms for x in s]), "fastest_ms": min(x.total_ms for x in s),
-            "stages": {k: _median([x.stage_ms.get(k, 0.0) for x in s]) for k in stages},
-            "cpu_ms": None}
+            "stages": {k: _median([x.stage_ms.get(k, 0.0) for x in s]) for k in stages}}
 
 
 def child(args):
