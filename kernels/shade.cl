@@ -60,7 +60,7 @@ __kernel void shade(
     }
     const material m = materials[patch_material[r.patch]];
     lanes3 col = shade_hit(&sh, &m, (shading_hit){P, splat3(n), r.u, r.v, FOOTPRINT_AT(clip + r.patch, r.u, r.v),
-                                                          r.patch});
+                                                          r.patch, -1});
     write_pixel(&o, s, (float3)(col.x, col.y, col.z), Z, n, r.patch, u, v);
 }
 

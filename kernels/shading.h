@@ -395,6 +395,7 @@ typedef struct {
     lanes u, v;    /* the hit's (u, v) on its piece */
     uv_footprint du;  /* the sample's footprint in (u, v) (FOOTPRINT_AT) */
     uint piece;    /* its piece (every lane's) */
+    lane_mask live;  /* the lanes that are hits (-1): the others' colour is not read, nor looked up */
 } shading_hit;
 
 /* The colour of a hit of material m: the one place either path shades. */
@@ -402,7 +403,7 @@ inline lanes3 shade_hit(const shading* sh, const material* m, shading_hit h)
 {
 #if TEXTURE
     lanes3 tex = texture_factor(sh->patch_material, sh->tex_info, sh->texels, sh->tables, sh->means, sh->piece_st,
-                                h.piece, h.u, h.v, h.du);
+                                h.piece, h.u, h.v, h.du, h.live);
 #else
     lanes3 tex = {(lanes)1.0f, (lanes)1.0f, (lanes)1.0f};
 #endif

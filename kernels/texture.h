@@ -31,6 +31,7 @@
 
 #define TEXTURE_LANES ((int)(sizeof(lanes) / sizeof(float)))
 typedef union { lanes v; float f[TEXTURE_LANES]; } lane_floats;  /* a lane's value each */
+typedef union { lane_mask v; int i[TEXTURE_LANES]; } lane_ints;
 
 /* The texel at integer (i, j) of a w x h image at `texels`, by the wrap mode; 0 outside (black). */
 inline float3 texel_at(__global const float4* texels, int w, int h, int i, int j, uint wrap)
@@ -237,11 +238,12 @@ inline float3 texel_lookup(__global const uint* info, __global const float4* tex
 }
 
 /* The texture factor of a material at a hit of piece `piece` at (u, v) on it with footprint fp in
-   (u, v) (one sample to the right, one down), in lanes: 1 where the material has no texture. */
+   (u, v) (one sample to the right, one down), in lanes: 1 where the material has no texture, 0 in
+   the lanes not `live` (no lookup there). */
 inline lanes3 texture_factor(__global const uint* patch_material, __global const uint* tex_info,
                              __global const float4* texels, __global const float4* tables,
                              __global const float4* means, __global const float* piece_st, uint piece, lanes u,
-                             lanes v, uv_footprint fp)
+                             lanes v, uv_footprint fp, lane_mask live)
 {
     uint mat = patch_material[piece];
     __global const uint* info = tex_info + 8u * mat;
@@ -278,10 +280,15 @@ inline lanes3 texture_factor(__global const uint* patch_material, __global const
 #endif
     /* a lane at a time (the lookups gather), through unions: the vector's alignment is kept */
     lane_floats X = {x}, Y = {y}, HX = {hx}, HY = {hy}, R, G, B;
+    lane_ints LIVE = {live};
 #if TEXTURE_MIP
     lane_floats DS0 = {dsdx}, DT0 = {dtdx}, DS1 = {dsdy}, DT1 = {dtdy};
 #endif
     for (int l = 0; l < TEXTURE_LANES; ++l) {
+        if (!LIVE.i[l]) {
+            R.f[l] = G.f[l] = B.f[l] = 0.0f;
+            continue;
+        }
 #if TEXTURE_MIP
         float3 f = texel_lookup(info, texels, tables, means[mat].xyz, X.f[l], Y.f[l], HX.f[l], HY.f[l], DS0.f[l],
                                 DT0.f[l], DS1.f[l], DT1.f[l]);

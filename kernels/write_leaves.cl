@@ -188,7 +188,8 @@ inline float3 shade_centre(__global const clip_patch* patch, __global const worl
     world_points(world, c);
     *nrm = patch_normal(c, *u, *v, &p);
     lanes3 col = shade_hit(&out->sh, m, (shading_hit){splat3(p), splat3(*nrm), (lanes)h.u, (lanes)h.v,
-                                                      FOOTPRINT_AT(patch, (lanes)h.u, (lanes)h.v), it.patch});
+                                                      FOOTPRINT_AT(patch, (lanes)h.u, (lanes)h.v), it.patch,
+                                                      (lane_mask)(-1)});
     return (float3)(col.x.s0, col.y.s0, col.z.s0);
 }
 #endif
@@ -407,6 +408,12 @@ inline void write_leaf(__global const clip_patch* patch, sample_box box, work_it
             b = select((lanes)(FOLD_STARTS_T), b, first);
         }
         lane_mask hit = refine8(Xp, Yp, Wp, a, b, sx, sy, k2 * near, &s, &t, &depth, &err);
+        if (!box.folds)  /* the lanes past the group's samples repeat its last one */
+            hit &= (int8)(0, 1, 2, 3, 4, 5, 6, 7) < lanes_used;
+        if (!any(hit)) {  /* nothing to shade or write */
+            c->rejected += (uint)(box.folds ? 1 : lanes_used);
+            continue;
+        }
         depth /= k2;
         s = clamp(s, 0.0f, 1.0f);
         t = clamp(t, 0.0f, 1.0f);
@@ -439,7 +446,7 @@ inline void write_leaf(__global const clip_patch* patch, sample_box box, work_it
 #endif
         lanes hu = rect.u0 + s * rect.su, hv = rect.v0 + t * rect.sv;
         shading_hit sample_hit = {ray_point(&out->sh, px, py, depth), (lanes3){vload8(0, NX), vload8(0, NY), vload8(0, NZ)},
-                                  hu, hv, FOOTPRINT_AT(patch, hu, hv), it.patch};
+                                  hu, hv, FOOTPRINT_AT(patch, hu, hv), it.patch, hit};
         lanes3 rgb = shade_hit(&out->sh, &m, sample_hit);
         vstore8(rgb.x, 0, CR); vstore8(rgb.y, 0, CG); vstore8(rgb.z, 0, CB);
         vstore8(convert_uint8((box.j0 + row - (int)row0) * (int)ws + box.i0 + col), 0, PX);
