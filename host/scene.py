@@ -32,6 +32,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from .bases import BASES, PATCH_TYPES, BasisError, basis_matrix, bilinear_to_bezier, mesh_patches, to_bezier
 from .filters import FILTERS
 from .texture import DEFAULT_ST, TEXTURE_FILTERS, WRAP_MODES, TextureError, check_header
 from .options import MAX_FILTER_WIDTH, MAX_SAMPLES, SAMPLERS
@@ -149,7 +150,7 @@ _LIGHT_KEYS = {
 _LIGHT_REQUIRED = {"ambient": (), "distant": ("to_light",), "point": ("position",)}
 _MATERIAL_KEYS = ("color", "ka", "kd", "ks", "specular_color", "exponent", "texture", "texture_wrap",
                   "texture_filter")
-_OBJECT_KEYS = ("name", "bpt", "patches", "material", "transform", "st")
+_OBJECT_KEYS = ("name", "bpt", "patches", "mesh", "basis", "type", "periodic", "material", "transform", "st")
 _TRANSFORM_KEYS = ("matrix", "scale", "rotate", "translate")
 
 _DEFAULT_AMBIENT_INTENSITY = 0.1
@@ -411,25 +412,44 @@ def _apply_transform(matrix: np.ndarray, patches: np.ndarray) -> np.ndarray:
     return patches @ matrix[:3, :3].T + matrix[:3, 3]
 
 
-def _inline_patches(value: Any, where: str) -> np.ndarray:
+def _inline_patches(value: Any, where: str, order: int = 4) -> np.ndarray:
+    """Inline patches, each `order` rows of `order` control points (4: bicubic, 2: bilinear)."""
     items = _list(value, where, "a list of patches")
-    out = np.empty((len(items), 4, 4, 3), dtype=np.float64)
+    out = np.empty((len(items), order, order, 3), dtype=np.float64)
+    what = f"{order} rows of {order} control points"
     for k, patch in enumerate(items):
         patch_where = _index(where, k)
-        rows = _list(patch, patch_where, "4 rows of 4 control points")
-        if len(rows) != 4:
-            raise _Invalid(patch_where, f"expected 4 rows of 4 control points, got {len(rows)} rows")
+        rows = _list(patch, patch_where, what)
+        if len(rows) != order:
+            raise _Invalid(patch_where, f"expected {what}, got {len(rows)} rows")
         for i, row in enumerate(rows):
             row_where = _index(patch_where, i)
-            points = _list(row, row_where, "4 control points")
-            if len(points) != 4:
-                raise _Invalid(row_where, f"expected 4 control points, got {len(points)}")
+            points = _list(row, row_where, f"{order} control points")
+            if len(points) != order:
+                raise _Invalid(row_where, f"expected {order} control points, got {len(points)}")
             for j, point in enumerate(points):
                 out[k, i, j] = _numbers(point, _index(row_where, j), 3, finite=False)
         bad = ~np.isfinite(out[k]).all(axis=2)
         if bad.any():
             i, j = np.argwhere(bad)[0]
             raise _Invalid(patch_where, f"control point [{i}][{j}] is not finite")
+    return out
+
+
+def _mesh_points(value: Any, where: str) -> np.ndarray:
+    """A mesh's control points, mesh[i][j] = [x, y, z] with i along u: (nu, nv, 3) float64."""
+    rows = _list(value, where, "a list of rows of control points (mesh[i][j], i along u)")
+    if not rows:
+        raise _Invalid(where, "expected at least one row of control points")
+    nv = len(_list(rows[0], _index(where, 0), "a row of control points"))
+    out = np.empty((len(rows), nv, 3), dtype=np.float64)
+    for i, row in enumerate(rows):
+        row_where = _index(where, i)
+        points = _list(row, row_where, "a row of control points")
+        if len(points) != nv:
+            raise _Invalid(row_where, f"expected {nv} control points (as row 0), got {len(points)}")
+        for j, point in enumerate(points):
+            out[i, j] = _numbers(point, _index(row_where, j), 3)
     return out
 
 
@@ -652,15 +672,35 @@ class _SceneReader:
         matrix = None
         if "transform" in f:
             matrix = self.transform(f["transform"], _key(where, "transform"))
-        has_bpt, has_inline = "bpt" in f, "patches" in f
-        if has_bpt and has_inline:
-            raise _Invalid(where, 'has both "bpt" and "patches"; give exactly one')
-        if has_bpt:
+        given = [key for key in ("bpt", "patches", "mesh") if key in f]
+        if len(given) > 1:
+            raise _Invalid(where, f'has {" and ".join(map(repr, given))}; give exactly one of "bpt", "patches" and "mesh"')
+        if not given:
+            raise _Invalid(where, 'needs one of "bpt" (a .bpt file), "patches" (inline control points) or "mesh" '
+                                  '(a control mesh)')
+        for key, needs in (("basis", ("patches", "mesh")), ("type", ("patches", "mesh")), ("periodic", ("mesh",))):
+            if key in f and given[0] not in needs:
+                raise _Invalid(_key(where, key), f'applies to {" and ".join(map(repr, needs))}, not to '
+                                                 f'{given[0]!r}' + (" (a .bpt file is Bezier)" if given[0] == "bpt" else ""))
+        patch_type = _choice(f.get("type", "bicubic"), _key(where, "type"), PATCH_TYPES, "patch type")
+        bases = self.basis(f.get("basis", "bezier"), _key(where, "basis"))
+        mesh_st = None
+        if given[0] == "bpt":
             patches = self.bpt_patches(f["bpt"], _key(where, "bpt"))
-        elif has_inline:
-            patches = _inline_patches(f["patches"], _key(where, "patches"))
+        elif given[0] == "patches":
+            order = 2 if patch_type == "bilinear" else 4
+            patches = _inline_patches(f["patches"], _key(where, "patches"), order)
+            patches = bilinear_to_bezier(patches) if order == 2 else to_bezier(patches, bases[0][0], bases[1][0])
         else:
-            raise _Invalid(where, 'needs one of "bpt" (a .bpt file) or "patches" (inline control points)')
+            mesh_where = _key(where, "mesh")
+            points = _mesh_points(f["mesh"], mesh_where)
+            periodic = self.periodic(f.get("periodic", False), _key(where, "periodic"))
+            try:
+                patches, mesh_st = mesh_patches(points, bases[0], bases[1], periodic, patch_type)
+            except BasisError as e:
+                raise _Invalid(mesh_where, f"{points.shape[0]} x {points.shape[1]} points: {e}") from None
+        if not np.isfinite(patches).all():
+            raise _Invalid(where, "the patches in Bezier form overflow float64")
         if matrix is not None:
             with np.errstate(over="ignore", invalid="ignore"):
                 patches = _apply_transform(matrix, patches)
@@ -670,8 +710,40 @@ class _SceneReader:
                 raise _Invalid(_key(where, "transform"), f"moves control point [{i}][{j}] of patch {k} beyond "
                                                          f"float64 range ({int(bad.any(axis=(1, 2)).sum())} such "
                                                          f"patches)")
-        st = _st_corners(f["st"], _key(where, "st"), len(patches)) if "st" in f else None
+        st = _st_corners(f["st"], _key(where, "st"), len(patches)) if "st" in f else mesh_st
         return name, material, patches, st
+
+    @staticmethod
+    def basis(value: Any, where: str) -> tuple:
+        """An object's `basis`: a name or a {"matrix", "step"} object, or a list of two such (u, v);
+        ((Mu, step_u), (Mv, step_v))."""
+        pair = value if _is_list(value) and len(value) == 2 and not _is_list(value[0]) else [value, value]
+        out = []
+        for k, item in enumerate(pair):
+            item_where = _index(where, k) if pair is value else where
+            try:
+                if isinstance(item, dict):
+                    extra = sorted(set(item) - {"matrix", "step"})
+                    if extra or "matrix" not in item:
+                        raise BasisError('a basis object has exactly "matrix" (4 x 4 numbers, T = [t^3, t^2, t, 1] '
+                                         'times it) and "step"')
+                    out.append(basis_matrix(item["matrix"], item.get("step")))
+                elif isinstance(item, str):
+                    out.append(basis_matrix(item))
+                else:
+                    raise BasisError(f"expected a basis name ({', '.join(BASES)}), a {{\"matrix\", \"step\"}} "
+                                     f"object or a list of two such (u, v), got {_describe(item)}")
+            except (BasisError, TypeError, ValueError) as e:
+                raise _Invalid(item_where, str(e)) from None
+        return tuple(out)
+
+    @staticmethod
+    def periodic(value: Any, where: str) -> tuple[bool, bool]:
+        """A mesh's `periodic`: true/false for both directions, or [u, v]."""
+        pair = value if _is_list(value) else [value, value]
+        if len(pair) != 2 or not all(isinstance(x, bool) for x in pair):
+            raise _Invalid(where, f"expected true, false or [u, v] of those, got {_describe(value)}")
+        return bool(pair[0]), bool(pair[1])
 
     @staticmethod
     def material_ref(value: Any, where: str, materials: dict[str, Material]) -> str:

@@ -31,6 +31,22 @@ def scene_dict(patches, width=64, height=64, eye=(0, 0, 0), look_at=(0, 0, -1), 
     }
 
 
+def _ring(mask):
+    """Pixels of `mask` or next to it (3x3 dilation)."""
+    p = np.pad(mask, 1)
+    out = np.zeros_like(mask)
+    for dj in range(3):
+        for di in range(3):
+            out |= p[dj:dj + mask.shape[0], di:di + mask.shape[1]]
+    return out
+
+
+def boundary(mask):
+    """Pixels with a 3x3 neighbour on the other side of `mask`'s edge: where the leaf test may
+    decide either way (Catmull's silhouette dilation, boundary ties)."""
+    return _ring(mask) & _ring(~mask)
+
+
 def make_scene(patches, **kw):
     return patchcl.scene_from_dict(scene_dict(patches, **kw))
 

@@ -45,7 +45,7 @@ import pytest
 import patchcl
 from patchcl import truth
 from patchcl import reference
-from conftest import ROOT, TEAPOT
+from conftest import ROOT, TEAPOT, boundary as _boundary
 
 EXTREME = ROOT / "scenes" / "extreme"
 DEADLINE_S = 60.0          # a render that runs longer than this has hung (the slowest case here takes 2 s)
@@ -133,22 +133,6 @@ def _check_frame(r):
     assert r.stats.counts["overflow"] == 0
     if _refined(r):   # Catmull's leaves: test_catmull_error_bound
         assert r.stats.max_error_px <= r.stats.error_bound_px
-
-
-def _ring(mask):
-    """Pixels of `mask` or next to it (3x3 dilation)."""
-    p = np.pad(mask, 1)
-    out = np.zeros_like(mask)
-    for dj in range(3):
-        for di in range(3):
-            out |= p[dj:dj + mask.shape[0], di:di + mask.shape[1]]
-    return out
-
-
-def _boundary(mask):
-    """Pixels with a 3x3 neighbour on the other side of `mask`'s edge: where the leaf test may
-    decide either way (Catmull's silhouette dilation, boundary ties)."""
-    return _ring(mask) & _ring(~mask)
 
 
 def _neighbour_spread(a, valid):
