@@ -27,7 +27,7 @@ def build_parser():
                        description="Render a scene file (JSON: docs/scene-format.md) to an image. The output's "
                                    "extension picks the format: .png .tif .jpg (8-bit sRGB) or .exr "
                                    "(float linear: R G B A Z and the --aov channels).")
-    r.add_argument("scene", help="scene file (.json)")
+    r.add_argument("scene", help="scene file: .json, or .rib (ASCII RenderMan RIB, its first frame; docs/scene-format.md)")
     r.add_argument("-o", "--output", required=True, help="image to write (.png, .tif, .jpg or .exr)")
     r.add_argument("--stats", action="store_true",
                    help="print per-stage device times and subdivision statistics")

@@ -815,8 +815,16 @@ def _read_text(path: str) -> str:
 
 
 def load_scene(path: str | os.PathLike) -> Scene:
-    """Read and validate a JSON scene file; relative file names inside resolve against its folder."""
+    """Read and validate a JSON scene file (or a RIB file's first frame: host/rib.py); relative file
+    names inside resolve against its folder."""
     label = os.fsdecode(path)
+    if label.lower().endswith(".rib"):
+        from .rib import read_rib
+        frames = read_rib(label)
+        if len(frames) > 1:
+            warnings.warn(SceneWarning(f"{label}: {len(frames)} frames: frame {frames[0].number} rendered "
+                                       f"(patchcl.rib.read_rib gives every frame)"), stacklevel=2)
+        return frames[0].scene
     try:
         if Path(label).exists() and not Path(label).is_file():
             raise OSError("not a regular file")

@@ -1,0 +1,195 @@
+"""RIB input (host/rib.py): small RIB files against their equivalent JSON scenes, bit for bit;
+errors with file and line; truncated and mutated files give errors or images, never a traceback;
+the public RIB files of ../shared/data/rib render."""
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import patchcl
+from patchcl.rib import RibError, RibWarning, read_rib
+from conftest import ROOT
+
+SHARED_RIB = ROOT.parent / "shared" / "data" / "rib"
+OPTS = patchcl.RenderOptions(width=48, height=36)
+FLIP = np.diag([1.0, 1.0, -1.0, 1.0])
+
+PATCH = " ".join(f"{x} {y} {0.3 * ((x * y) % 2)}" for y in (-1, -0.3, 0.3, 1) for x in (-1, -0.3, 0.3, 1))
+RIB = f"""# a test scene
+Format 48 36 1
+Projection "perspective" "fov" [40]
+Clipping 0.5 100
+PixelSamples 2 2
+PixelFilter "gaussian" 2 2
+Translate 0 0 6
+Rotate 20 1 0 0
+WorldBegin
+  LightSource "ambientlight" 1 "intensity" [0.2]
+  LightSource "distantlight" 2 "intensity" 0.9 "from" [0 0 -1] "to" [0 0 0]
+  AttributeBegin
+    Color [1 0.5 0.25]
+    Surface "plastic" "Ks" [0.4] "roughness" [0.05]
+    Translate -1.2 0 0
+    Basis "b-spline" 1 "catmull-rom" 1
+    Patch "bicubic" "P" [{PATCH}]
+  AttributeEnd
+  ObjectBegin 7
+    Scale 0.5 0.5 0.5
+    PatchMesh "bilinear" 2 "nonperiodic" 3 "nonperiodic" "P" [0 0 0  1 0 0  0 1 0  1 1 0  0 2 0.5  1 2 0.5]
+  ObjectEnd
+  TransformBegin
+    Translate 1 -0.5 0
+    ObjectInstance 7
+  TransformEnd
+  ReadArchive "part.rib"
+WorldEnd
+"""
+PART = 'Surface "matte"\nTranslate 0 0 -1\nPatch "bilinear" "P" [-3 -3 0  3 -3 0  -3 3 0  3 3 0]\n'
+
+
+def _rotx(deg):
+    c, s = np.cos(np.radians(deg)), np.sin(np.radians(deg))
+    m = np.eye(4)
+    m[1:3, 1:3] = [[c, -s], [s, c]]
+    return m
+
+
+def _tr(x, y, z):
+    m = np.eye(4)
+    m[:3, 3] = (x, y, z)
+    return m
+
+
+def _equivalent_json():
+    """The scene RIB describes, written by hand in the JSON form (docs/scene-format.md, "RIB input")."""
+    cam = _tr(0, 0, 6) @ _rotx(20)
+    to = lambda m: (FLIP @ cam @ m).tolist()
+    pts = np.array(PATCH.split(), dtype=float).reshape(4, 4, 3).transpose(1, 0, 2)
+    from patchcl.bases import BASES
+    plastic = {"color": [1, 0.5, 0.25], "ka": 1.0, "kd": 0.5, "ks": 0.4, "exponent": 1 / 0.05,
+               "specular_color": [1, 1, 1]}
+    matte = {"color": [1, 1, 1], "ka": 1.0, "kd": 1.0, "ks": 0.0}
+    mesh = np.array([0, 0, 0, 1, 0, 0, 0, 1, 0, 1, 1, 0, 0, 2, 0.5, 1, 2, 0.5], dtype=float).reshape(3, 2, 3)
+    return {
+        "image": {"width": 48, "height": 36, "samples": 2, "filter": "gaussian", "filter_width": 2},
+        "camera": {"eye": [0, 0, 0], "look_at": [0, 0, -1], "up": [0, 1, 0], "fov_y": 40, "near": 0.5},
+        "lights": [{"type": "ambient", "color": [1, 1, 1], "intensity": 0.2},
+                   {"type": "distant", "color": [1, 1, 1], "intensity": 0.9,
+                    "to_light": (FLIP @ cam)[:3, :3].dot([0, 0, -1]).tolist()}],
+        "materials": {"p": plastic, "m": matte},
+        "objects": [
+            {"patches": [pts.tolist()], "material": "p", "transform": {"matrix": to(_tr(-1.2, 0, 0))},
+             "basis": [{"matrix": BASES["b-spline"][0].tolist(), "step": 1},
+                       {"matrix": BASES["catmull-rom"][0].tolist(), "step": 1}]},
+            {"mesh": mesh.transpose(1, 0, 2).tolist(), "type": "bilinear", "material": "m",
+             "transform": {"matrix": to(_tr(1, -0.5, 0) @ np.diag([0.5, 0.5, 0.5, 1]))}},
+            {"patches": [np.array([[[-3, -3, 0], [-3, 3, 0]], [[3, -3, 0], [3, 3, 0]]]).tolist()], "type": "bilinear",
+             "material": "m", "transform": {"matrix": to(_tr(0, 0, -1))}},
+        ]}
+
+
+@pytest.fixture()
+def rib_dir(tmp_path):
+    (tmp_path / "scene.rib").write_text(RIB)
+    (tmp_path / "part.rib").write_text(PART)
+    return tmp_path
+
+
+def test_rib_gives_the_equivalent_json_scenes_image_bit_for_bit(rib_dir):
+    """Transforms, attribute and transform scoping, Basis, Patch, a bilinear PatchMesh in an
+    instanced object, an archive, lights, PixelSamples and PixelFilter."""
+    (frame,) = read_rib(rib_dir / "scene.rib")
+    want = patchcl.scene_from_dict(_equivalent_json())
+    np.testing.assert_array_equal(frame.scene.patches, want.patches)
+    a = patchcl.render(frame.scene, patchcl.RenderOptions())
+    b = patchcl.render(want, patchcl.RenderOptions())
+    assert a.alpha.mean() > 0.3
+    for name in ("color", "alpha", "z"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+
+
+@pytest.mark.parametrize("text, message", [
+    ("WorldBegin\nAttributeBegin\nWorldEnd\n", "scene.rib:3: WorldEnd without WorldBegin; AttributeBegin at line 2 is open"),
+    ("WorldBegin\nAttributeEnd\n", "scene.rib:2: AttributeEnd without AttributeBegin"),
+    ("WorldBegin\n", "scene.rib: WorldBegin at 1 has no WorldEnd"),
+    ("WorldBegin\nTranslate 1 2\nWorldEnd\n", "scene.rib:2: expected 3 numbers, got 2"),
+    ("WorldBegin\nFoo 1 2 3\nWorldEnd\n", "scene.rib:2: unknown request 'Foo'"),
+    ("WorldBegin\nTranslate 1 2 3 ]\nWorldEnd\n", "scene.rib:2: ']' without '['"),
+    ("WorldBegin\nPatch \"bicubic\" \"P\" [0 0 0]\nWorldEnd\n", "scene.rib:2: P: expected 48 numbers, got 3"),
+    ("WorldBegin\nReadArchive \"missing.rib\"\nWorldEnd\n", "scene.rib:2: ReadArchive: cannot read"),
+    ("WorldBegin\nPatchMesh \"bicubic\" 5 \"nonperiodic\" 4 \"nonperiodic\" \"P\" [" + "0 0 0 " * 20 + "]\nWorldEnd\n",
+     "scene.rib:2: 5 x 4 points: along u, a nonperiodic mesh (step 3) needs 4 + k * 3 points, got 5"),
+    ("WorldBegin\nColor [1 1]\nWorldEnd\n", "scene.rib:2: expected 3 numbers, got 2"),
+    ("Format 10 10 1\n", "no WorldBegin/WorldEnd"),
+    ("WorldBegin\n\"P\"\nWorldEnd\n", "scene.rib:1: WorldBegin takes no arguments, got 1"),
+])
+def test_malformed_rib_is_an_error_naming_file_and_line(tmp_path, text, message):
+    (tmp_path / "scene.rib").write_text(text)
+    with pytest.raises(RibError) as e:
+        read_rib(tmp_path / "scene.rib")
+    assert message in str(e.value)
+
+
+def test_requests_outside_the_subset_warn_once_each_with_their_line(tmp_path):
+    (tmp_path / "scene.rib").write_text('Hider "hidden"\nWorldBegin\nSphere 1 -1 1 360\nSides 1\nWorldEnd\n')
+    with pytest.warns(RibWarning) as record:
+        (frame,) = read_rib(tmp_path / "scene.rib")
+    text = [str(w.message) for w in record]
+    assert any(":1: Hider" in t for t in text) and any(":3: Sphere" in t for t in text)
+    assert any(":4: Sides 1" in t for t in text)
+    assert len(frame.scene.patches) == 0
+
+
+def test_cli_renders_a_rib_file(rib_dir, tmp_path):
+    import subprocess, sys
+    out = tmp_path / "out.png"
+    p = subprocess.run([sys.executable, "-m", "patchcl", "render", str(rib_dir / "scene.rib"), "-o", str(out)],
+                       capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    assert out.exists()
+    (tmp_path / "bad.rib").write_text("WorldBegin\nTranslate 1\nWorldEnd\n")
+    p = subprocess.run([sys.executable, "-m", "patchcl", "render", str(tmp_path / "bad.rib"), "-o", str(out) + "2.png"],
+                       capture_output=True, text=True, timeout=300)
+    assert p.returncode == 2 and "bad.rib:2:" in p.stderr and "Traceback" not in p.stderr
+    assert not Path(str(out) + "2.png").exists()
+
+
+def test_fuzz_truncated_and_mutated_rib_gives_errors_or_scenes(rib_dir):
+    """Every prefix of the test file at 40 cut points, and 200 single-character mutations: each read
+    ends in a Scene or a RibError/SceneError, never another exception (and never a hang: the reader
+    is a single pass)."""
+    rng = np.random.default_rng(5)
+    cuts = sorted(set(rng.integers(0, len(RIB), 40).tolist()))
+    texts = [RIB[:c] for c in cuts]
+    for _ in range(200):
+        k = int(rng.integers(0, len(RIB)))
+        texts.append(RIB[:k] + rng.choice(list('[]"#0.-e x\n')) + RIB[k + 1:])
+    outcomes = {"scene": 0, "error": 0}
+    for text in texts:
+        (rib_dir / "scene.rib").write_text(text)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            try:
+                read_rib(rib_dir / "scene.rib")
+                outcomes["scene"] += 1
+            except patchcl.SceneError:
+                outcomes["error"] += 1
+    assert outcomes["scene"] and outcomes["error"]
+
+
+@pytest.mark.skipif(not SHARED_RIB.is_dir(), reason="../shared/data/rib is absent (the public RIB files are read there)")
+@pytest.mark.parametrize("name, coverage", [("aqsis_periodic_test.rib", (0.2, 0.4)), ("aqsis_sticky.rib", (0.2, 0.4)),
+                                            ("ncca_teapot.rib", (0.1, 0.5))])
+def test_public_rib_files_render(tmp_path, name, coverage):
+    path = SHARED_RIB / name
+    if name == "ncca_teapot.rib":   # an archive without a camera: wrapped
+        path = tmp_path / "wrap.rib"
+        path.write_text(f'Format 64 48 1\nProjection "perspective" "fov" 40\nTranslate 0 -1 9\nRotate -100 1 0 0\n'
+                        f'WorldBegin\nLightSource "distantlight" 1 "from" [0 0 -1] "to" [0 0 0]\n'
+                        f'ReadArchive "{SHARED_RIB / name}"\nWorldEnd\n')
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RibWarning)
+        (frame,) = read_rib(path)
+    r = patchcl.render(frame.scene, patchcl.RenderOptions(width=64, height=48))
+    assert coverage[0] <= r.alpha.mean() <= coverage[1], r.alpha.mean()
