@@ -27,8 +27,11 @@ def build_parser():
                        description="Render a scene file (JSON: docs/scene-format.md) to an image. The output's "
                                    "extension picks the format: .png .tif .jpg (8-bit sRGB) or .exr "
                                    "(float linear: R G B A Z and the --aov channels).")
-    r.add_argument("scene", help="scene file: .json, or .rib (ASCII RenderMan RIB, its first frame; docs/scene-format.md)")
-    r.add_argument("-o", "--output", required=True, help="image to write (.png, .tif, .jpg or .exr)")
+    r.add_argument("scene", help="scene file: .json, or .rib (ASCII RenderMan RIB: every frame, in order; "
+                                 "docs/scene-format.md)")
+    r.add_argument("-o", "--output", help="image to write (.png, .tif, .jpg or .exr); required for a JSON scene; "
+                                          "for a RIB file of one frame it replaces the Display names, without it "
+                                          "each frame writes its Displays (relative to the current folder)")
     r.add_argument("--stats", action="store_true",
                    help="print per-stage device times and subdivision statistics")
     r.add_argument("-q", "--quiet", action="store_true", help="print nothing but warnings and errors")
@@ -69,19 +72,58 @@ def _devices():
     return 0
 
 
+RIB_CHANNELS = {"rgb": ("R", "G", "B"), "rgba": ("R", "G", "B", "A"), "z": ("Z",), "rgbz": ("R", "G", "B", "Z"),
+                "rgbaz": ("R", "G", "B", "A", "Z")}
+
+
+def _jobs(args):
+    """[(scene, [(output path, channels or None)])]: one for a JSON scene, one per RIB frame."""
+    from . import load_scene
+    if not args.scene.lower().endswith(".rib"):
+        if not args.output:
+            raise ValueError("render: -o/--output is required for a JSON scene")
+        return [(load_scene(args.scene), [(args.output, None)])]
+    from .rib import read_rib
+    frames = read_rib(args.scene)
+    if args.output:
+        if len(frames) > 1:
+            raise ValueError(f"render: -o names one file, and {args.scene} has {len(frames)} frames: leave -o "
+                             f"out, and each frame writes its Display")
+        return [(frames[0].scene, [(args.output, None)])]
+    jobs = []
+    for f in frames:
+        if not f.displays:
+            raise ValueError(f"{args.scene}: frame {f.number} has no Display and no -o names its output")
+        jobs.append((f.scene, [(name, RIB_CHANNELS[mode]) for name, _, mode in f.displays]))
+    return jobs
+
+
 def _render(args):
-    from . import load_scene, memory, render, write_image
-    from .device import select_device
     from .output import check_output_path
-    from .render import check_frame, sampling
-    kind = check_output_path(args.output)
     if not args.verify_max_seconds > 0:
         raise ValueError(f"--verify-max-seconds: expected a number of seconds > 0, got {args.verify_max_seconds:g}")
+    if args.output:
+        check_output_path(args.output)
+    jobs = _jobs(args)
+    for _, outputs in jobs:  # every output's format and folder, before the first render
+        for path, _ in outputs:
+            check_output_path(path)
+    for scene, outputs in jobs:
+        _render_one(args, scene, outputs)
+    return 0
+
+
+def _render_one(args, scene, outputs):
+    from . import memory, render, write_image
+    from .device import select_device
+    from .output import format_kind
+    from .render import check_frame, sampling
+    kinds = [format_kind(path) for path, _ in outputs]
+    float_out = "float" in kinds
     options = from_args(args, "render")
-    if options.aovs and kind != "float":
+    if options.aovs and not float_out:
         print(f"patchcl: warning: --aov {','.join(options.aovs)} is written only to .exr files; "
-              f"{args.output} gets colour only", file=sys.stderr)
-    scene = load_scene(args.scene)
+              f"{', '.join(p for p, _ in outputs)} gets colour only", file=sys.stderr)
     w, h = options.width or scene.width, options.height or scene.height
     written_aovs = options.aovs
     n, jitter, name, radius, resolving = sampling(scene, options)
@@ -95,9 +137,9 @@ def _render(args):
                              + f" is {w * h * n * n}: verify at a smaller --width/--height")
         options = dataclasses.replace(options, aovs=tuple(dict.fromkeys(written_aovs + ("normal", "uv"))))
     # The frame and the host memory of the whole command, checked before anything large is allocated.
-    extra = (memory.write_bytes(w, h, kind, len(written_aovs) if kind == "float" else 0)
+    extra = (sum(memory.write_bytes(w, h, kind, len(written_aovs) if kind == "float" else 0) for kind in kinds)
              + (memory.TRUTH_BYTES * w * h * n * n if args.verify else 0))
-    check_frame(scene, options, select_device(options.device), extra, args.output)
+    check_frame(scene, options, select_device(options.device), extra, outputs[0][0])
     if args.verify:
         estimate = truth.estimate_seconds(scene, n * w, n * h)
         if not estimate <= args.verify_max_seconds:
@@ -105,8 +147,9 @@ def _render(args):
                              f"more than --verify-max-seconds {args.verify_max_seconds:g}; verify at a "
                              f"smaller --width/--height or raise the limit")
     result = render(scene, options)
-    write_image(args.output, result, aovs=written_aovs)
-    _state["written"] = args.output
+    for path, channels in outputs:
+        write_image(path, result, aovs=written_aovs, channels=channels)
+        _state["written"] = path
     if args.stats:
         print(result.stats.table())
     if args.verify:
@@ -125,9 +168,8 @@ def _render(args):
             print(format_metrics(compare(result, t, scene.patches, result.view)))
     if not args.quiet:
         s = result.stats
-        print(f"wrote {args.output} ({s.width}x{s.height}, {s.patches} patches, {s.total_ms:.0f} ms on "
-              f"{s.device.split(' (')[0]})")
-    return 0
+        print(f"wrote {', '.join(p for p, _ in outputs)} ({s.width}x{s.height}, {s.patches} patches, "
+              f"{s.total_ms:.0f} ms on {s.device.split(' (')[0]})")
 
 
 class Terminated(KeyboardInterrupt):

@@ -72,10 +72,12 @@ def check_folder(path):
         raise ValueError(f"{path}: is a folder")
 
 
-def write_image(path, result, aovs=None):
+def write_image(path, result, aovs=None, channels=None):
     """Write a RenderResult to `path`; the extension picks the format. `aovs` (default: those the
-    render made) selects the extra EXR channels. Raises ValueError for an unknown extension or a
-    missing AOV, and WriteError (an OSError) when the file cannot be written; in every case the file
+    render made) selects the extra EXR channels; `channels` (default: all), a subset of the
+    format's channel names to write, in its order (a RIB Display's mode: ("R", "G", "B") for rgb,
+    ("Z",) for z). Raises ValueError for an unknown extension, a missing AOV or a channel the format
+    lacks, and WriteError (an OSError) when the file cannot be written; in every case the file
     at `path`, if any, is left as it was (an interrupt too: a KeyboardInterrupt raised after the new
     file is in place has the attribute `written` set to the path)."""
     path = os.fspath(path)
@@ -103,6 +105,12 @@ def write_image(path, result, aovs=None):
         pixels = np.concatenate(planes, axis=-1, dtype=np.float32)
         names = ["R", "G", "B", "A"][: pixels.shape[-1]]
     del planes
+    if channels is not None:
+        missing = [c for c in channels if c not in names]
+        if missing:
+            raise ValueError(f"{path}: a {ext} file has no channel {', '.join(missing)} (it has {' '.join(names)})")
+        keep = [k for k, c in enumerate(names) if c in channels]
+        pixels, names = np.ascontiguousarray(pixels[..., keep]), [names[k] for k in keep]
 
     buf = oiio.ImageBuf(pixels)
     del pixels

@@ -193,3 +193,26 @@ def test_public_rib_files_render(tmp_path, name, coverage):
         (frame,) = read_rib(path)
     r = patchcl.render(frame.scene, patchcl.RenderOptions(width=64, height=48))
     assert coverage[0] <= r.alpha.mean() <= coverage[1], r.alpha.mean()
+
+
+def test_cli_renders_every_frame_to_its_displays(tmp_path):
+    """Two FrameBegin frames, each to its Display with its mode's channels (z: one Z channel, rgb:
+    no alpha), relative to the current folder; -o with several frames is refused."""
+    import subprocess, sys
+    import OpenImageIO as oiio
+    patch = 'Patch "bilinear" "P" [-1 -1 0 1 -1 0 -1 1 0 1 1 0]'
+    (tmp_path / "two.rib").write_text(
+        f'FrameBegin 1\nDisplay "f1.exr" "file" "z"\nDisplay "+f1.png" "file" "rgba"\nFormat 32 24 1\n'
+        f'WorldBegin\nTranslate 0 0 3\n{patch}\nWorldEnd\nFrameEnd\n'
+        f'FrameBegin 2\nDisplay "f2.png" "file" "rgb"\nFormat 32 24 1\nWorldBegin\nTranslate 0 0 4\n{patch}\n'
+        f'WorldEnd\nFrameEnd\n')
+    p = subprocess.run([sys.executable, "-m", "patchcl", "render", "two.rib", "-q"], cwd=tmp_path,
+                       capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    spec = {n: oiio.ImageInput.open(str(tmp_path / n)).spec() for n in ("f1.exr", "f1.png", "f2.png")}
+    assert list(spec["f1.exr"].channelnames) == ["Z"] and spec["f1.png"].nchannels == 4 and spec["f2.png"].nchannels == 3
+    z = oiio.ImageBuf(str(tmp_path / "f1.exr")).get_pixels(oiio.FLOAT)[..., 0]
+    assert np.isclose(np.nanmin(z), 3.0, rtol=1e-5)   # the patch 3 units down the view axis
+    p = subprocess.run([sys.executable, "-m", "patchcl", "render", "two.rib", "-o", "x.png"], cwd=tmp_path,
+                       capture_output=True, text=True, timeout=300)
+    assert p.returncode == 2 and "2 frames" in p.stderr and not (tmp_path / "x.png").exists()
