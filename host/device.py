@@ -41,7 +41,7 @@ FILE_DEFINES = {
                      "FOLD_STARTS_T", "SUBDIVISION", "OWNED_TILES", "SORT_TILE", "ZBUF_ATOMIC64", "ZBUF_RELAXED_LOAD",
                      "TARGET_ARCH", "N_DISTANT", "N_POINT", "HAS_SPECULAR", "SPECULAR_POWER", "SPECULAR_CUTOFF",
                      "TWO_SIDED", "AOV_NORMAL", "AOV_UV", "HIT_FOOTPRINT", "PREFETCH", "JITTER", "AA_AREA", "TEXTURE",
-                     "TEXTURE_AREA", "TEXTURE_MIP"),
+                     "TEXTURE_AREA", "TEXTURE_MIP", "CULL"),
     "commit": ("LEAF_SAMPLES", "ZBUF_ATOMIC64", "TARGET_ARCH"),
     "frame": ("SORT_TILE", "AOV_NORMAL", "AOV_UV", "NONTEMPORAL_STORES", "JITTER", "AA_AREA", "TEXTURE", "TEXTURE_AREA",
               "TEXTURE_MIP", "TARGET_ARCH"),
@@ -352,6 +352,7 @@ def kernel_defines(scene, options, atomic64, cpu=False, relaxed=False, arch=None
         "TEXTURE": bool(textured),  # texture.h, where a material the scene uses has a texture
         "TEXTURE_AREA": by_area,    # and its summed-area tables, where one filters by area
         "TEXTURE_MIP": by_mip,      # and its pyramids, where one filters trilinearly
+        "CULL": every or scene.patch_cull is not None,   # an object shows one side (sides 1)
     }
 
 

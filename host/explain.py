@@ -101,6 +101,9 @@ def features(scene, options, defines, zreason, arch_why=""):
           "specialise off, or the specular materials' exponents differ or are not integers in [1, 256]")
          + " (SPECULAR_POWER, SPECULAR_CUTOFF)"),
         ("two-sided", onoff(d.get("TWO_SIDED")), "--two-sided / --no-two-sided (TWO_SIDED)"),
+        ("one-sided", onoff(d.get("CULL")), ("specialise off" if not options.specialise else
+                                             "an object with \"sides\": 1 (RIB Sides 1)" if d.get("CULL") else
+                                             "every object shows both sides") + " (CULL)"),
         ("AOVs", ", ".join(aovs) or "none",
          ("specialise off: both written" if not options.specialise else "--aov") + " (AOV_NORMAL, AOV_UV)"),
         ("z-buffer", "atomic64" if d.get("ZBUF_ATOMIC64") else "two-pass", zreason + " (ZBUF_ATOMIC64)"),

@@ -19,7 +19,7 @@ class Frame:
     raster-homogeneous, world: eye-relative world axes; n_pieces of them), the z-buffer (zbuf) and
     hit records (zrec, None where write_tiles shades as it writes), and the kernels' SHADING_ARGS,
     OUTPUT_ARGS (kernels/shading.h) and AREA_ARGS (kernels/area.h: empty but for Catmull's area
-    averaging) by parameter name, for the band's samples."""
+    averaging) by parameter name, for the band's samples, and CULL_ARG (kernels/write_leaves.cl)."""
     width: int
     height: int
     row0: int
@@ -33,6 +33,7 @@ class Frame:
     shading: dict
     outputs: dict
     area: dict
+    cull: dict   # {"piece_cull": buffer} where CULL (kernels/write_leaves.cl), else empty
 
 
 def output_planes(renderer, defines, w, h, samples=None):

@@ -389,6 +389,11 @@ class Renderer:
                 events.append(("upload", cl.enqueue_copy(queue, world_g, world_np, is_blocking=False)))
             shading = shading_args(ctx, scene, pieces, view, defines, options)
             area = area_buffers(self, surfaces(scene.patches)[pieces.patch], sw * band_rows) if defines["AA_AREA"] else {}
+            cull = {}
+            if defines["CULL"]:   # each piece's side (Scene.patch_cull), 0 where every patch shows both
+                signs = np.zeros(len(pieces.patch), np.int8) if scene.patch_cull is None else scene.patch_cull[pieces.patch]
+                cull["piece_cull"] = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=np.ascontiguousarray(
+                    signs if len(signs) else np.zeros(1, np.int8), dtype=np.int8))
             if resolving:
                 k0, weights = filters.weights(filter_name, radius, n)
                 resolve = Resolve(self, kernels["shade"], outputs_g, pixels_g, n, width, height, k0, weights)
@@ -397,7 +402,7 @@ class Renderer:
             for k, band in enumerate(plan):
                 frame = Frame(width=sw, height=sh, row0=band.row0, rows=band.rows, near=view.near, clip=clip_g,
                               world=world_g, n_pieces=len(clip_np), zbuf=zbuf_g, zrec=zrec_g, shading=shading,
-                              outputs=outputs_g, area=area)
+                              outputs=outputs_g, area=area, cull=cull)
                 clear = FrameClear(self, kernels["shade"], frame, scene, owned,
                                    memory.tiled_samples(sw, band.rows, tile))   # enqueued by run()
                 subs.append(Subdivision(self, kernels, defines, frame, options).run(clear, hold))

@@ -39,6 +39,7 @@ SKIPPED = {"ShadingRate", "Option", "Attribute", "Hider", "Displacement", "Atmos
            "ScopedCoordinateSystem", "EditBegin", "EditEnd", "IfBegin", "IfEnd", "Else", "ElseIf"}
 NO_ARGUMENTS = {"WorldBegin", "WorldEnd", "AttributeBegin", "AttributeEnd", "TransformBegin", "TransformEnd",
                 "FrameEnd", "ObjectEnd", "Identity", "ReverseOrientation"}
+REVERSED = {"outside": "inside", "inside": "outside", "lh": "rh", "rh": "lh"}
 FILTERS = {"box": "box", "triangle": "triangle", "gaussian": "gaussian", "catmull-rom": "catmull-rom",
            "separable-catmull-rom": "catmull-rom", "mitchell": "mitchell", "lanczos": "lanczos",
            "sinc": "lanczos"}
@@ -150,6 +151,19 @@ def _rotation(angle, axis):
     return m
 
 
+def _our_orientation(orientation, object_to_camera):
+    """A Sides 1 primitive's `orientation` key: which side of ours is RenderMan's front. RenderMan's
+    normal is dP/du x dP/dv in (left-handed) camera space, flipped where the orientation is
+    right-handed ("outside" takes the object space's handedness: left where the object-to-camera
+    transform keeps it, det > 0; "inside" the other), and the front faces the eye. In our space,
+    z negated, that normal becomes minus ours, so RenderMan's front is our "reverse" for a
+    left-handed orientation and our "normal" for a right-handed one."""
+    det = np.linalg.det(object_to_camera[:3, :3])
+    if orientation in ("outside", "inside"):
+        orientation = ("lh" if det > 0 else "rh") if orientation == "outside" else ("rh" if det > 0 else "lh")
+    return "reverse" if orientation == "lh" else "normal"
+
+
 class _Reader:
     def __init__(self, path):
         self.path = path
@@ -158,7 +172,8 @@ class _Reader:
                         "displays": [], "samples": None, "filter": None}
         self.option_stack = []
         self.ctm = np.eye(4)
-        self.attrs = {"color": (1.0, 1.0, 1.0), "surface": ("matte", {}), "basis": (BASES["bezier"], BASES["bezier"])}
+        self.attrs = {"color": (1.0, 1.0, 1.0), "surface": ("matte", {}), "basis": (BASES["bezier"], BASES["bezier"]),
+                      "sides": 2, "orientation": "outside"}
         self.stack = []          # (kind, ctm, attrs) for AttributeBegin, TransformBegin, WorldBegin, FrameBegin
         self.world = None        # the world's content while in WorldBegin/End
         self.frame_number = None
@@ -401,16 +416,18 @@ class _Reader:
             self.warn(where, "Opacity: patchcl renders opaque surfaces only: opaque")
 
     def r_Orientation(self, a, where, *_):
-        if len(a) != 1 or a[0] not in ("outside", "inside", "lh", "rh"):
+        if len(a) != 1 or a[0] not in REVERSED:
             raise RibError(f"{where}: Orientation: expected outside, inside, lh or rh")
+        self.attrs["orientation"] = a[0]
 
     def r_ReverseOrientation(self, a, where, *_):
-        pass  # shading is two-sided; the normal outputs are dP/du x dP/dv (docs/scene-format.md)
+        self.attrs["orientation"] = REVERSED[self.attrs["orientation"]]
 
     def r_Sides(self, a, where, *_):
         (n,) = _nums(a, where, 1)
-        if n == 1:
-            self.warn(where, "Sides 1 (back faces culled) is not supported yet: rendered two-sided")
+        if n not in (1.0, 2.0):
+            raise RibError(f"{where}: Sides: expected 1 or 2, got {n:g}")
+        self.attrs["sides"] = int(n)
 
     def r_Surface(self, a, where, *_):
         if not a or not isinstance(a[0], str):
@@ -491,13 +508,17 @@ class _Reader:
         return FLIP @ self.world["camera"] @ ctm
 
     def _emit(self, obj, ctm):
+        sides, orientation = obj.pop("_sides"), obj.pop("_orientation")
         obj["transform"] = {"matrix": self._to_ours(ctm).tolist()}
+        if sides == 1:
+            obj["sides"], obj["orientation"] = 1, _our_orientation(orientation, self.world["camera"] @ ctm)
         self.world["objects"].append(obj)
 
     def _geometry(self, obj, where):
         self._need_world(where, "geometry")
         obj["material"] = self._material(where)
         obj["name"] = where
+        obj["_sides"], obj["_orientation"] = self.attrs["sides"], self.attrs["orientation"]
         if self.defining is not None:
             self.defining[2].append((obj, np.linalg.inv(self.defining[1]) @ self.ctm))
         else:

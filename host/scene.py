@@ -134,6 +134,8 @@ class Scene:
     filter: str = "box"  # image.filter (filters.FILTERS)
     filter_width: float | None = None  # image.filter_width in pixels (None: the filter's default)
     patch_st: np.ndarray | None = None  # (P, 4, 2) float64 (s, t) at corners (u, v) = 00, 10, 01, 11; None: (u, v)
+    patch_cull: np.ndarray | None = None  # (P,) int8 (objects' sides 1): +1 keeps the side the normal
+    #                                      dP/du x dP/dv faces, -1 the other, 0 both; None: every patch 0
 
 
 LIGHT_KINDS = ("ambient", "distant", "point")
@@ -150,7 +152,9 @@ _LIGHT_KEYS = {
 _LIGHT_REQUIRED = {"ambient": (), "distant": ("to_light",), "point": ("position",)}
 _MATERIAL_KEYS = ("color", "ka", "kd", "ks", "specular_color", "exponent", "texture", "texture_wrap",
                   "texture_filter")
-_OBJECT_KEYS = ("name", "bpt", "patches", "mesh", "basis", "type", "periodic", "material", "transform", "st")
+_OBJECT_KEYS = ("name", "bpt", "patches", "mesh", "basis", "type", "periodic", "material", "transform", "st", "sides",
+                "orientation")
+ORIENTATIONS = ("normal", "reverse")
 _TRANSFORM_KEYS = ("matrix", "scale", "rotate", "translate")
 
 _DEFAULT_AMBIENT_INTENSITY = 0.1
@@ -495,7 +499,7 @@ class _SceneReader:
         lights = self.lights(root["lights"], camera) if "lights" in root else _default_lights(camera)
         if "objects" not in root:
             raise _Invalid("objects", "required key is missing (use [] for an empty scene)")
-        patches, patch_material, objects, uses_builtin, patch_st = self.objects(root["objects"], materials)
+        patches, patch_material, objects, uses_builtin, patch_st, patch_cull = self.objects(root["objects"], materials)
         material_list = list(materials.values())
         if uses_builtin:
             material_list.append(DEFAULT_MATERIAL)
@@ -516,6 +520,7 @@ class _SceneReader:
             filter=filt,
             filter_width=filter_width,
             patch_st=patch_st,
+            patch_cull=patch_cull,
         )
 
     def image(self, value: Any) -> tuple:
@@ -627,10 +632,11 @@ class _SceneReader:
 
     def objects(
         self, value: Any, materials: dict[str, Material]
-    ) -> tuple[np.ndarray, np.ndarray, tuple[ObjectInfo, ...], bool, np.ndarray | None]:
+    ) -> tuple[np.ndarray, np.ndarray, tuple[ObjectInfo, ...], bool, np.ndarray | None, np.ndarray | None]:
         """All objects' patches, their material indices, the ObjectInfos, whether the built-in
-        default material is used (it then takes the index after the defined ones), and the
-        patches' (s, t) corners (None where no object gives `st`)."""
+        default material is used (it then takes the index after the defined ones), the patches'
+        (s, t) corners (None where no object gives `st`) and their cull signs (None where every
+        object is two-sided)."""
         items = _list(value, "objects", "a list of objects")
         index_of = {name: i for i, name in enumerate(materials)}
         builtin_index = len(materials)
@@ -639,10 +645,12 @@ class _SceneReader:
         uses_builtin = False
         first = 0
         st_chunks: list[np.ndarray] = []
+        culls: list[int] = []
         for i, item in enumerate(items):
             where = _index("objects", i)
-            name, material_name, patches, st = self.object(item, where, materials)
+            name, material_name, patches, st, cull = self.object(item, where, materials)
             st_chunks.append(st)
+            culls.append(cull)
             material = index_of.get(material_name, builtin_index)
             uses_builtin = uses_builtin or material == builtin_index
             chunks.append(patches)
@@ -658,13 +666,16 @@ class _SceneReader:
         if any(st is not None for st in st_chunks):
             patch_st = np.concatenate([np.broadcast_to(DEFAULT_ST if st is None else st, (info.count, 4, 2))
                                        for st, info in zip(st_chunks, infos)]) if infos else None
-        return all_patches, patch_material, tuple(infos), uses_builtin, patch_st
+        patch_cull = None
+        if any(culls):
+            patch_cull = np.repeat(np.array(culls, dtype=np.int8), [info.count for info in infos]).astype(np.int8)
+        return all_patches, patch_material, tuple(infos), uses_builtin, patch_st, patch_cull
 
     def object(
         self, value: Any, where: str, materials: dict[str, Material]
-    ) -> tuple[str, str, np.ndarray, np.ndarray | None]:
-        """The object's name, material name, world-space patches and their (s, t) corners (None
-        where it gives no `st`)."""
+    ) -> tuple[str, str, np.ndarray, np.ndarray | None, int]:
+        """The object's name, material name, world-space patches, their (s, t) corners (None
+        where it gives no `st`) and its cull sign (Scene.patch_cull)."""
         f = self.fields(value, where, _OBJECT_KEYS)
         name = _string(f["name"], _key(where, "name")) if "name" in f else where
         material_value = f.get("material", DEFAULT_MATERIAL.name)
@@ -711,7 +722,12 @@ class _SceneReader:
                                                          f"float64 range ({int(bad.any(axis=(1, 2)).sum())} such "
                                                          f"patches)")
         st = _st_corners(f["st"], _key(where, "st"), len(patches)) if "st" in f else mesh_st
-        return name, material, patches, st
+        sides = f.get("sides", 2)
+        if sides not in (1, 2) or isinstance(sides, bool):
+            raise _Invalid(_key(where, "sides"), f"expected 1 (the back culled) or 2, got {_describe(sides)}")
+        orientation = _choice(f.get("orientation", "normal"), _key(where, "orientation"), ORIENTATIONS, "orientation")
+        cull = 0 if sides == 2 else (1 if orientation == "normal" else -1)
+        return name, material, patches, st, cull
 
     @staticmethod
     def basis(value: Any, where: str) -> tuple:

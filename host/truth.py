@@ -272,7 +272,7 @@ def _single_root(c):
 
 def _newton(ctrl, sx, sy, u, v):
     """Newton on (f, g) = 0 from (u, v) for patches ctrl (N, 4, 4, 3) of (X, Y, W): (u, v, Z,
-    residual in pixels), NaN where it failed."""
+    residual in pixels, det d(f, g)/d(u, v) at the last point), NaN where it failed."""
     with np.errstate(all="ignore"):
         for step in range(NEWTON_STEPS + 1):
             p, pu, pv = _jet(ctrl, u, v)
@@ -284,11 +284,21 @@ def _newton(ctrl, sx, sy, u, v):
             det = fu * gv - fv * gu
             u = np.clip(u - (f * gv - g * fv) / det, -1.0, 2.0)
             v = np.clip(v - (fu * g - gu * f) / det, -1.0, 2.0)
-        return u, v, p[:, 2], np.maximum(np.abs(f), np.abs(g)) / np.abs(p[:, 2])
+        return u, v, p[:, 2], np.maximum(np.abs(f), np.abs(g)) / np.abs(p[:, 2]), fu * gv - fv * gu
 
 
-def _isolate(s, clip, sx, sy, near, best, hits, stats):
-    """Steps 2-3 for the pairs s (dict: nets 'c' of (f, g, W), 'ray', 'patch', rectangle)."""
+def _kept(cull, patch, det):
+    """The hits on the side their patch keeps (Scene.patch_cull; cull None: every side): the
+    surface faces the viewer, its normal dP/du x dP/dv towards the eye, where det d(f, g)/d(u, v)
+    < 0 (the raster's y runs down), as in kernels/write_leaves.cl."""
+    if cull is None:
+        return np.ones(len(patch), dtype=bool)
+    c = cull[patch]
+    return (c == 0) | (c * det < 0)
+
+def _isolate(s, clip, sx, sy, near, best, hits, stats, cull=None):
+    """Steps 2-3 for the pairs s (dict: nets 'c' of (f, g, W), 'ray', 'patch', rectangle); a hit
+    on a side its patch culls (cull: Scene.patch_cull) is no hit."""
     while len(s["lu"]):
         n = len(s["lu"])
         c = s["c"].reshape(n, 16, 3)
@@ -313,11 +323,11 @@ def _isolate(s, clip, sx, sy, near, best, hits, stats):
         k = np.flatnonzero((cert | small) & ~deep)
         if len(k):
             stats["newton"] += len(k)
-            u, v, z, res = _newton(clip[s["patch"][k]], sx[ray[k]], sy[ray[k]],
-                                   (ulo[k] + uhi[k]) / 2, (vlo[k] + vhi[k]) / 2)
+            u, v, z, res, det = _newton(clip[s["patch"][k]], sx[ray[k]], sy[ray[k]],
+                                        (ulo[k] + uhi[k]) / 2, (vlo[k] + vhi[k]) / 2)
             ok = ((res <= RESIDUAL_PX) & (u >= ulo[k] - UV_TOL) & (u <= uhi[k] + UV_TOL)
                   & (v >= vlo[k] - UV_TOL) & (v <= vhi[k] + UV_TOL))
-            hit = ok & (z > near)
+            hit = ok & (z > near) & _kept(cull, s["patch"][k], det)
             if hit.any():
                 stats["max_residual_px"] = max(stats["max_residual_px"], res[hit].max())
                 hits.append((ray[k][hit], s["patch"][k][hit], np.clip(u[hit], 0, 1), np.clip(v[hit], 0, 1), z[hit]))
@@ -326,9 +336,12 @@ def _isolate(s, clip, sx, sy, near, best, hits, stats):
         if deep.any():
             d = np.flatnonzero(deep)
             u, v = (ulo[d] + uhi[d]) / 2, (vlo[d] + vhi[d]) / 2
-            z = _jet(clip[s["patch"][d]], u, v)[0][:, 2]
+            p, pu, pv = _jet(clip[s["patch"][d]], u, v)
+            z = p[:, 2]
+            rx, ry = sx[ray[d]], sy[ray[d]]
+            det = (pu[:, 0] - rx * pu[:, 2]) * (pv[:, 1] - ry * pv[:, 2]) - (pv[:, 0] - rx * pv[:, 2]) * (pu[:, 1] - ry * pu[:, 2])
             stats["deep"] += len(d)
-            hit = z > near
+            hit = (z > near) & _kept(cull, s["patch"][d], det)
             hits.append((ray[d][hit], s["patch"][d][hit], u[hit], v[hit], z[hit]))
             np.minimum.at(best, ray[d][hit], z[hit])
         keep = ~done
@@ -382,7 +395,7 @@ def cast_points(scene, width, height, sx, sy, progress=False):
             fgw = np.stack([c[..., 0] - sx[pt, None, None] * c[..., 2],
                             c[..., 1] - sy[pt, None, None] * c[..., 2], c[..., 2]], -1)
             s = dict(c=fgw, ray=pt, **{k: regions[k][r] for k in ("patch", "u0", "v0", "lu", "lv")})
-            _isolate(s, clip, sx, sy, near, best, hits, stats)
+            _isolate(s, clip, sx, sy, near, best, hits, stats, scene.patch_cull)
             lo = hi
             if progress and (time.monotonic() - t_last > 1.0 or lo == len(held)):
                 t_last = time.monotonic()

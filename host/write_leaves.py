@@ -31,7 +31,7 @@ def _frame_args(frame, stats_g):
     """The arguments both paths share: the patches, the z-buffer, the sample grid and its band."""
     return dict(patches=frame.clip, world=frame.world, zbuf=frame.zbuf, stats=stats_g, ws=np.uint32(frame.width),
                 hs=np.uint32(frame.height), row0=np.uint32(frame.row0), rows=np.uint32(frame.rows),
-                near=np.float32(frame.near))
+                near=np.float32(frame.near), **frame.cull)
 
 
 class WriteTiles:

@@ -58,8 +58,11 @@ inline void power_partials8(const float p[16], lanes s, lanes t, lanes* f, lanes
    the power basis) and forms F, G from them; a lane stops with a residual below REFINE_STOP, after a step below
    1e-4 of the leaf (the next one would be below float32 rounding), where the Jacobian vanishes,
    or from its fourth point on, 3/4 of the leaf outside its rectangle (a miss).
-   Sets s, t, the depth W(s, t) and the residual in samples at the last point evaluated; returns
-   the lanes (-1) that converged onto the part of the patch in front of the near plane. */
+   Sets s, t, the depth W(s, t), the residual in samples and the Jacobian's determinant
+   det d(F, G)/d(s, t) (W^2 times the projection's: negative where the surface faces the viewer,
+   its normal dP/du x dP/dv towards the eye, the raster's y running down) at the last point
+   evaluated; returns the lanes (-1) that converged onto the part of the patch in front of the near
+   plane. */
 /* A component's value and partials at the parameter centre: (v, d/ds, d/dt). */
 inline float3 centre_partials(const float c[16])
 {
@@ -80,7 +83,7 @@ inline void linear_start(float3 Xc, float3 Yc, float3 Wc, lanes sx, lanes sy, la
 }
 
 inline lane_mask refine8(const float X[16], const float Y[16], const float W[16], lanes a, lanes b,
-                         lanes sx, lanes sy, float near, lanes* s, lanes* t, lanes* depth, lanes* err)
+                         lanes sx, lanes sy, float near, lanes* s, lanes* t, lanes* depth, lanes* err, lanes* jac)
 {
     lanes f, fs, ft, g, gs, gt, det, wv, ws, wt;
     lane_mask live = (lane_mask)(-1), last = (lane_mask)(0);
@@ -110,6 +113,7 @@ inline lane_mask refine8(const float X[16], const float Y[16], const float W[16]
     }
     *depth = w;
     *err = sqrt(e2) / w;
+    *jac = fs * gt - ft * gs;
     *s = a; *t = b;
     return isgreater(*depth, (lanes)near) & islessequal(*err, (lanes)REFINE_TOL)
          & isgreaterequal(a, (lanes)-EDGE_TOL) & islessequal(a, (lanes)(1.0f + EDGE_TOL))

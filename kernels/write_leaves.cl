@@ -25,6 +25,11 @@
      N_DISTANT, N_POINT, HAS_SPECULAR, SPECULAR_POWER, SPECULAR_CUTOFF, TWO_SIDED, AOV_NORMAL, AOV_UV,
      HIT_FOOTPRINT         see shading.h (write_tiles shades the samples it wins)
      JITTER          0|1   stratified samples (shading.h: sample_jitter); only with REFINE
+     CULL            0|1   some pieces show one side only (Scene.patch_cull, piece_cull): a sample is
+                           kept where cull * det < 0, det the Jacobian's determinant of the piece's
+                           projection (refine.h: refine8; without REFINE and in area averaging the
+                           leaf centre's), i.e. where the normal dP/du x dP/dv faces the viewer for
+                           cull +1 and faces away for -1
      PREFETCH        0|1   write_tiles prefetches each leaf's record and the lines its box writes
                            (PoCL on x86: __builtin_prefetch)
      TARGET_ARCH     see target.h */
@@ -46,6 +51,26 @@ typedef int8 lane_mask;
 #if AA_AREA && !OWNED_TILES
 #error "AA_AREA: the leaves of a pixel are taken in order by the work-item owning it (OWNED_TILES)"
 #endif
+
+#if CULL  /* the argument of both kernels, and a piece's sign */
+#define CULL_ARG , __global const char* piece_cull  /* in: per piece 0 (both sides), +1 or -1 (Scene.patch_cull) */
+#define CULL_OF(piece) ((int)piece_cull[piece])
+#define CULL_PASS , piece_cull
+#else
+#define CULL_ARG
+#define CULL_OF(piece) 0
+#define CULL_PASS
+#endif
+
+/* Whether the leaf's parameter centre lies on the side `cull` keeps (cull 0: every side). */
+inline bool centre_kept(const float X[16], const float Y[16], const float W[16], int cull)
+{
+    if (!cull) return true;
+    float3 xc = centre_partials(X), yc = centre_partials(Y), wc = centre_partials(W);
+    float x = xc.x / wc.x, y = yc.x / wc.x;
+    float det = (xc.y - x * wc.y) * (yc.z - y * wc.z) - (xc.z - x * wc.z) * (yc.y - y * wc.y);
+    return (float)cull * det < 0.0f;
+}
 
 #define HULL_MARGIN 0.01f  /* samples: beyond REFINE_TOL and the EDGE_TOL overhang (3e-5 of a leaf) */
 
@@ -200,10 +225,14 @@ inline float3 shade_centre(__global const clip_patch* patch, __global const worl
    the nearest leaf centre among those overlapping a pixel, for its depth, normal and (u, v). */
 inline void area_leaf(__global const clip_patch* patch, sample_box box, work_item it,
                       __global const world_patch* world, uint ws, uint row0, uint rows, float near,
-                      __global ulong* zbuf, leaf_out out, leaf_counts* c)
+                      __global ulong* zbuf, leaf_out out, leaf_counts* c, int cull)
 {
     float X[16], Y[16], W[16];
     subpatch(patch, it.u0, LEVEL_U(it.levels), it.v0, LEVEL_V(it.levels), X, Y, W);
+    if (!centre_kept(X, Y, W, cull)) {  /* the side this piece does not show */
+        ++c->rejected;
+        return;
+    }
     const int corner[4] = {0, 12, 15, 3};  /* (u, v) = (0, 0), (1, 0), (1, 1), (0, 1) */
     float2 q[4];
     for (int k = 0; k < 4; ++k) {
@@ -246,10 +275,10 @@ inline void area_leaf(__global const clip_patch* patch, sample_box box, work_ite
    frame's: its origin (Newton's) is the same whatever the band. */
 inline void write_leaf(__global const clip_patch* patch, sample_box box, work_item it, uint nearest,
                        __global const world_patch* world, uint ws, uint row0, uint rows, float near,
-                       __global ulong* zbuf, leaf_out out, leaf_counts* c)
+                       __global ulong* zbuf, leaf_out out, leaf_counts* c, int cull)
 {
 #if AA_AREA
-    area_leaf(patch, box, it, world, ws, row0, rows, near, zbuf, out, c);
+    area_leaf(patch, box, it, world, ws, row0, rows, near, zbuf, out, c, cull);
     return;
 #endif
 #if OWNED_TILES
@@ -407,9 +436,12 @@ inline void write_leaf(__global const clip_patch* patch, sample_box box, work_it
             a = select((lanes)(FOLD_STARTS_S), a, first);
             b = select((lanes)(FOLD_STARTS_T), b, first);
         }
-        lane_mask hit = refine8(Xp, Yp, Wp, a, b, sx, sy, k2 * near, &s, &t, &depth, &err);
+        lanes jac;
+        lane_mask hit = refine8(Xp, Yp, Wp, a, b, sx, sy, k2 * near, &s, &t, &depth, &err, &jac);
         if (!box.folds)  /* the lanes past the group's samples repeat its last one */
             hit &= (int8)(0, 1, 2, 3, 4, 5, 6, 7) < lanes_used;
+        if (cull)  /* the side this piece shows (CULL) */
+            hit &= isless((float)cull * jac, (lanes)0.0f);
         if (!any(hit)) {  /* nothing to shade or write */
             c->rejected += (uint)(box.folds ? 1 : lanes_used);
             continue;
@@ -476,6 +508,10 @@ inline void write_leaf(__global const clip_patch* patch, sample_box box, work_it
 #else
     /* Every sample gets the leaf's parameter centre; one straddling the near plane a depth kept in
        front of it. */
+    if (!centre_kept(X, Y, W, cull)) {  /* the side this piece does not show */
+        c->rejected += (uint)nc;
+        return;
+    }
     float wc = centre_value(W);
     uint depth_bits = as_uint(fmax(wc, nextafter(near, INFINITY)));
     float xc = centre_value(X) / wc, yc = centre_value(Y) / wc;
@@ -504,11 +540,12 @@ inline void write_leaf(__global const clip_patch* patch, sample_box box, work_it
 /* A listed leaf, whose leaf_nearest has the float bits `nearest` (its sort key's low word). */
 inline void write_listed(__global const clip_patch* patches, leaf_record r, uint nearest,
                          __global const world_patch* world, uint ws, uint row0, uint rows, float near,
-                         __global ulong* zbuf, leaf_out out, leaf_counts* c)
+                         __global ulong* zbuf, leaf_out out, leaf_counts* c CULL_ARG)
 {
     work_item it = r.item;
     sample_box box = {r.i0, r.j0, r.ni, r.nj, r.folds, r.k2};
-    write_leaf(patches + it.patch, box, it, nearest, world + it.patch, ws, row0, rows, near, zbuf, out, c);
+    write_leaf(patches + it.patch, box, it, nearest, world + it.patch, ws, row0, rows, near, zbuf, out, c,
+               CULL_OF(it.patch));
 }
 
 /* A work-item's counts into the statistics (`counters`: global or local). */
@@ -543,7 +580,8 @@ __kernel void write_tiles(
     uint ws, uint hs,                    /* sample grid */
     uint row0, uint rows,                /* the band of sample rows the z-buffer and outputs hold */
     float near,
-    __global const world_patch* world,   /* in: every patch, world axes, eye at the origin (normals) */
+    __global const world_patch* world    /* in: every patch, world axes, eye at the origin (normals) */
+    CULL_ARG,
     SHADING_ARGS,
     OUTPUT_ARGS                          /* in/out: the frame's pixels (shading.h) */
     AREA_ARGS)                           /* in/out: the pixels' runs (area.h), where AA_AREA */
@@ -566,7 +604,8 @@ __kernel void write_tiles(
         }
 #endif
         ulong key = tile_keys[k];
-        write_listed(patches, leaves[(uint)key], (uint)(key >> 32), world, ws, row0, rows, near, zbuf, &sink, &c);
+        write_listed(patches, leaves[(uint)key], (uint)(key >> 32), world, ws, row0, rows, near, zbuf, &sink, &c
+                     CULL_PASS);
     }
     __global uint* counters = stats;
     ADD_LEAF_STATS(c);
@@ -584,7 +623,8 @@ __kernel void write_leaves(
     uint ws, uint hs,                    /* sample grid */
     uint row0, uint rows,                /* the band of sample rows the z-buffer holds */
     float near,
-    __global const world_patch* world)   /* in: every patch, world axes, eye at the origin (normals) */
+    __global const world_patch* world    /* in: every patch, world axes, eye at the origin (normals) */
+    CULL_ARG)
 {
     uint i = get_global_id(0);
     __local uint lstats[NSTATS];  /* the counts of the work-group, then one global atomic each */
@@ -597,7 +637,7 @@ __kernel void write_leaves(
     if (i < count) {
         ulong key = tile_keys[first + i];
         write_listed(patches, leaves[(uint)key], (uint)(key >> 32), world, ws, row0, rows, near, zbuf,
-                     slots + (size_t)LEAF_SAMPLES * i, &c);
+                     slots + (size_t)LEAF_SAMPLES * i, &c CULL_PASS);
     }
     ADD_LEAF_STATS(c);
     barrier(CLK_LOCAL_MEM_FENCE);

@@ -132,12 +132,12 @@ def test_malformed_rib_is_an_error_naming_file_and_line(tmp_path, text, message)
 
 
 def test_requests_outside_the_subset_warn_once_each_with_their_line(tmp_path):
-    (tmp_path / "scene.rib").write_text('Hider "hidden"\nWorldBegin\nSphere 1 -1 1 360\nSides 1\nWorldEnd\n')
+    (tmp_path / "scene.rib").write_text('Hider "hidden"\nWorldBegin\nSphere 1 -1 1 360\nOpacity [0.5 0.5 0.5]\nWorldEnd\n')
     with pytest.warns(RibWarning) as record:
         (frame,) = read_rib(tmp_path / "scene.rib")
     text = [str(w.message) for w in record]
     assert any(":1: Hider" in t for t in text) and any(":3: Sphere" in t for t in text)
-    assert any(":4: Sides 1" in t for t in text)
+    assert any(":4: Opacity" in t for t in text)
     assert len(frame.scene.patches) == 0
 
 

@@ -38,7 +38,8 @@ __kernel void refine_stage(__global const float* nets, __global const float* sam
     power_net(X, Xp); power_net(Y, Yp); power_net(W, Wp);
     lanes sx = vload8(2 * i, samples), sy = vload8(2 * i + 1, samples), a, b, s, t, depth, err;
     linear_start(Xc, Yc, Wc, sx, sy, &a, &b);
-    lane_mask hit = refine8(Xp, Yp, Wp, a, b, sx, sy, near, &s, &t, &depth, &err);
+    lanes jac;
+    lane_mask hit = refine8(Xp, Yp, Wp, a, b, sx, sy, near, &s, &t, &depth, &err, &jac);
     vstore8(select((lanes)0.0f, (lanes)1.0f, hit), 5 * i, out);
     vstore8(s, 5 * i + 1, out); vstore8(t, 5 * i + 2, out);
     vstore8(depth, 5 * i + 3, out); vstore8(err, 5 * i + 4, out);

@@ -23,6 +23,7 @@ Cases (8x8 to 24x24 pixels; the worklist budget is 1 MiB unless said, see BUDGET
                      degenerate-refine: refine, leaf_size 2
   collapsed          a cone-like patch with its u = 0 edge collapsed to the apex, 16x16
   empty              a scene with no patches, 8x8
+  sides              the teapot with "sides": 1 (CULL), refine; sides-gpu: atomic leaf writes
   selftest           not a render: a kernel with an out-of-bounds write and one with a data race
 Exit status 1 if any case raised (its line says FAILED and why).
 """
@@ -114,6 +115,7 @@ def cases():
         "empty": (lambda: make_scene([], width=8, height=8), dict()),
         "texture": (lambda: patchcl.load_scene(TEAPOT.parent / "teapot_photo.json"),
                     dict(width=16, height=16, aovs=("uv",))),
+        "sides": (one_sided_teapot, dict(width=16, height=16, refine=True)),
     }
 
 
@@ -121,7 +123,14 @@ DEFAULT_CASES = ["layout", "teapot", "two-pass", "chunked", "chunked-2p", "light
                  "refine", "refine-leaf", "casteljau", "catmull", "near", "near-refine", "degenerate",
                  "degenerate-refine", "collapsed", "empty", "teapot-gpu", "chunked-gpu", "refine-gpu", "tiles", "aa", "aa-gpu",
                  "bands", "bands-gpu", "area", "area-tiles", "texture", "texture-gpu", "texture-nearest",
-                 "texture-ewa"]
+                 "texture-ewa", "sides", "sides-gpu"]
+
+
+def one_sided_teapot():
+    """The teapot with "sides": 1, its outside shown (CULL)."""
+    d = json.loads(TEAPOT.read_text())
+    d["objects"][0].update(sides=1, orientation="reverse")
+    return patchcl.scene_from_dict(d, path=str(TEAPOT))
 
 
 def lights_scene():
@@ -151,7 +160,8 @@ VARIANT_CASES = {"teapot-gpu": ("teapot", {"leaf_writes": "atomic"}, None),
                  "area-tiles": ("refine", {"aa": "area"}, 4),
                  "texture-gpu": ("texture", {"leaf_writes": "atomic"}, None),
                  "texture-nearest": ("texture", {"texture_filter": "nearest", "samples": 2}, None),
-                 "texture-ewa": ("texture", {"texture_filter": "ewa"}, None)}
+                 "texture-ewa": ("texture", {"texture_filter": "ewa"}, None),
+                 "sides-gpu": ("sides", {"leaf_writes": "atomic"}, None)}
 
 
 def render_case(name, device=None):
