@@ -77,24 +77,27 @@ RIB_CHANNELS = {"rgb": ("R", "G", "B"), "rgba": ("R", "G", "B", "A"), "z": ("Z",
 
 
 def _jobs(args):
-    """[(scene, [(output path, channels or None)])]: one for a JSON scene, one per RIB frame."""
+    """[(scene getter, [(output path, channels or None)], frame)]: one for a JSON scene, one per RIB
+    frame (frame: its RibFrame, else None)."""
     from . import load_scene
     if not args.scene.lower().endswith(".rib"):
         if not args.output:
             raise ValueError("render: -o/--output is required for a JSON scene")
-        return [(load_scene(args.scene), [(args.output, None)])]
+        scene = load_scene(args.scene)
+        return [(lambda: scene, [(args.output, None)], None)]
     from .rib import read_rib
     frames = read_rib(args.scene)
     if args.output:
         if len(frames) > 1:
             raise ValueError(f"render: -o names one file, and {args.scene} has {len(frames)} frames: leave -o "
                              f"out, and each frame writes its Display")
-        return [(frames[0].scene, [(args.output, None)])]
+        return [(lambda: frames[0].scene, [(args.output, None)], frames[0])]
     jobs = []
     for f in frames:
         if not f.displays:
             raise ValueError(f"{args.scene}: frame {f.number} has no Display and no -o names its output")
-        jobs.append((f.scene, [(name, RIB_CHANNELS[mode]) for name, _, mode in f.displays]))
+        jobs.append((lambda f=f: f.scene, [(name, "shadow" if kind in ("zfile", "shadow") else RIB_CHANNELS[mode])
+                                            for name, kind, mode in f.displays], f))
     return jobs
 
 
@@ -105,20 +108,32 @@ def _render(args):
     if args.output:
         check_output_path(args.output)
     jobs = _jobs(args)
-    for _, outputs in jobs:  # every output's format and folder, before the first render
-        for path, _ in outputs:
-            check_output_path(path)
-    for scene, outputs in jobs:
-        _render_one(args, scene, outputs)
+    from .output import check_folder
+    for _, outputs, _ in jobs:  # every output's format and folder, before the first render
+        for path, channels in outputs:
+            (check_folder if channels == "shadow" else check_output_path)(path)   # a map is EXR by any name
+    for get_scene, outputs, frame in jobs:
+        for source, target, where in (frame.make_shadows if frame else ()):
+            _make_shadow(source, target, where)
+        _render_one(args, get_scene(), outputs, frame)
     return 0
 
 
-def _render_one(args, scene, outputs):
+def _make_shadow(source, target, where):
+    """RIB MakeShadow: the depth map a "zfile" Display wrote is the shadow map; copied to its name."""
+    from .shadow import read_map, write_map
+    if not os.path.isfile(source):
+        raise ValueError(f"{where}: MakeShadow: no depth file {source} (a \"zfile\" Display of an earlier frame "
+                         f"writes it)")
+    write_map(target, read_map(source))
+
+
+def _render_one(args, scene, outputs, frame=None):
     from . import memory, render, write_image
     from .device import select_device
     from .output import format_kind
     from .render import check_frame, sampling
-    kinds = [format_kind(path) for path, _ in outputs]
+    kinds = ["float" if channels == "shadow" else format_kind(path) for path, channels in outputs]
     float_out = "float" in kinds
     options = from_args(args, "render")
     if options.aovs and not float_out:
@@ -148,7 +163,13 @@ def _render_one(args, scene, outputs):
                              f"smaller --width/--height or raise the limit")
     result = render(scene, options)
     for path, channels in outputs:
-        write_image(path, result, aovs=written_aovs, channels=channels)
+        if channels == "shadow":   # a depth map from this frame's camera, in the RIB's world
+            from .shadow import ShadowMap, write_map
+            m = result.view.raster_from_world @ frame.ours_from_rib
+            m[:2] /= result.stats.samples   # from the sample raster to the pixels'
+            write_map(path, ShadowMap(z=result.z, raster_from_world=m))
+        else:
+            write_image(path, result, aovs=written_aovs, channels=channels)
         _state["written"] = path
     if args.stats:
         print(result.stats.table())

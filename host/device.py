@@ -41,12 +41,12 @@ FILE_DEFINES = {
                      "FOLD_STARTS_T", "SUBDIVISION", "OWNED_TILES", "SORT_TILE", "ZBUF_ATOMIC64", "ZBUF_RELAXED_LOAD",
                      "TARGET_ARCH", "N_DISTANT", "N_POINT", "HAS_SPECULAR", "SPECULAR_POWER", "SPECULAR_CUTOFF",
                      "TWO_SIDED", "AOV_NORMAL", "AOV_UV", "HIT_FOOTPRINT", "PREFETCH", "JITTER", "AA_AREA", "TEXTURE",
-                     "TEXTURE_AREA", "TEXTURE_MIP", "CULL"),
+                     "TEXTURE_AREA", "TEXTURE_MIP", "CULL", "N_SPOT", "SHADOWS"),
     "commit": ("LEAF_SAMPLES", "ZBUF_ATOMIC64", "TARGET_ARCH"),
     "frame": ("SORT_TILE", "AOV_NORMAL", "AOV_UV", "NONTEMPORAL_STORES", "JITTER", "AA_AREA", "TEXTURE", "TEXTURE_AREA",
               "TEXTURE_MIP", "TARGET_ARCH"),
     "shade": ("REFINE", "TARGET_ARCH", "SORT_TILE", "ZBUF_ATOMIC64", "N_DISTANT", "N_POINT", "HAS_SPECULAR", "SPECULAR_POWER", "SPECULAR_CUTOFF", "TWO_SIDED", "AOV_NORMAL", "AOV_UV", "HIT_FOOTPRINT", "JITTER", "TEXTURE", "TEXTURE_AREA",
-              "TEXTURE_MIP"),
+              "TEXTURE_MIP", "N_SPOT", "SHADOWS"),
 }
 PROGRAM_DEFINES = {p: tuple(dict.fromkeys(k for f in files for k in FILE_DEFINES[f]))
                    for p, files in PROGRAM_FILES.items()}
@@ -305,7 +305,7 @@ def kernel_defines(scene, options, atomic64, cpu=False, relaxed=False, arch=None
     PoCL on x86-64 (device_traits); samples: per axis, n x n a pixel (the leaf test's bound and the
     tiles in samples follow it: leaf_size_samples, sort_tile); jitter: stratified samples (JITTER)."""
     kinds = [light.kind for light in scene.lights]
-    n_lit = kinds.count("distant") + kinds.count("point")
+    n_lit = kinds.count("distant") + kinds.count("point") + kinds.count("spot")
     used = set(np.asarray(scene.patch_material).tolist())
     every = not options.specialise
     power = 0 if every else specular_power(scene.materials[m] for m in used)
@@ -342,6 +342,8 @@ def kernel_defines(scene, options, atomic64, cpu=False, relaxed=False, arch=None
         "PREFETCH": bool(x86) and owned,   # write_tiles prefetches leaf records and output lines
         "N_DISTANT": -1 if every else kinds.count("distant"),
         "N_POINT": -1 if every else kinds.count("point"),
+        "N_SPOT": -1 if every else kinds.count("spot"),
+        "SHADOWS": every or any(l.kind == "spot" and l.shadow is not None for l in scene.lights),
         "HAS_SPECULAR": every or (n_lit > 0 and any(scene.materials[m].ks > 0 for m in used)),
         "SPECULAR_POWER": power,
         "SPECULAR_CUTOFF": float(np.float32(2.0 ** (-100.0 / power))) if power else 0.0,

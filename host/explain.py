@@ -78,7 +78,8 @@ def features(scene, options, defines, zreason, arch_why=""):
     if d.get("N_DISTANT", 0) < 0 or d.get("N_POINT", 0) < 0:
         light_how = "light counts are kernel arguments (specialise off)"
     else:
-        light_how = f"compiled in: N_DISTANT {d.get('N_DISTANT')}, N_POINT {d.get('N_POINT')}"
+        light_how = (f"compiled in: N_DISTANT {d.get('N_DISTANT')}, N_POINT {d.get('N_POINT')}, N_SPOT {d.get('N_SPOT')}"
+                     + (", shadow maps (SHADOWS)" if d.get("SHADOWS") else ""))
     if not options.specialise:
         spec_why = "specialise off: compiled in"
     elif d.get("HAS_SPECULAR"):
@@ -86,14 +87,15 @@ def features(scene, options, defines, zreason, arch_why=""):
     elif not spec_mats:
         spec_why = "no material in use has ks > 0"
     else:
-        spec_why = "no distant or point light"
+        spec_why = "no distant, point or spot light"
     aovs = [a for a, k in (("normal", "AOV_NORMAL"), ("uv", "AOV_UV")) if d.get(k)]
     out = [
         ("image", f"{options.width or scene.width}x{options.height or scene.height}",
          "options" if options.width or options.height else "the scene's image"),
         ("patches", f"{len(scene.patches)} in {len(scene.objects)} object{'s' * (len(scene.objects) != 1)}",
          f"{len(used)} material{'s' * (len(used) != 1)} used"),
-        ("lights", f"{kinds.count('ambient')} ambient, {kinds.count('distant')} distant, {kinds.count('point')} point",
+        ("lights", f"{kinds.count('ambient')} ambient, {kinds.count('distant')} distant, {kinds.count('point')} point, "
+                   f"{kinds.count('spot')} spot",
          light_how),
         ("specular", onoff(d.get("HAS_SPECULAR")), spec_why + " (HAS_SPECULAR)"),
         ("exponent", str(d["SPECULAR_POWER"]) + " by squaring" if d.get("SPECULAR_POWER") else "exp2(e log2 rv)",

@@ -6,6 +6,7 @@ budget. Tests compare the device with it: where the two differ, the kernel is wr
 rounding moved a decision that sat within rounding of a sample point (a boundary tie).
 """
 from dataclasses import dataclass
+import math
 
 import numpy as np
 
@@ -391,10 +392,20 @@ def texture_factor(scene, patch, u, v):
     return out
 
 
-def shade(scene, patch, u, v, two_sided=True):
+def spot_falloff(light, c):
+    """RenderMan's spotlight at cos(angle from the axis) c (kernels/shading.h: spot_falloff)."""
+    outer, inner = math.cos(math.radians(light.cone_angle)), math.cos(math.radians(light.cone_angle - light.cone_delta))
+    inside = c > outer
+    cc = np.where(inside, c, 1.0)
+    t = np.clip((cc - outer) / (inner - outer), 0.0, 1.0) if inner > outer else np.ones_like(cc)
+    return np.where(inside, cc ** light.beam_distribution * t * t * (3.0 - 2.0 * t), 0.0)
+
+
+def shade(scene, patch, u, v, two_sided=True, occlusion=None):
     """Colour (N, 3) and unflipped normal (N, 3) at the hits (patch, u, v) (kernels/shade.cl),
     with the eye at the origin of world axes; a textured material's colour times its texture
-    (texture_factor)."""
+    (texture_factor). occlusion(k, points): the fraction of light k reaching world points (N, 3),
+    for the shadowed spot lights (None: unshadowed)."""
     eye = np.asarray(scene.camera.eye, dtype=np.float64)
     ctrl = scene.patches[patch] - eye
     n, p = surface_normal(ctrl, u, v)
@@ -407,7 +418,7 @@ def shade(scene, patch, u, v, two_sided=True):
     ka, kd, ks, ex = (np.array([getattr(m, f) for m in mats]) for f in ("ka", "kd", "ks", "exponent"))
     spec = np.array([m.specular_color for m in mats]).reshape(-1, 3)
     col = np.zeros_like(p)
-    for light in scene.lights:
+    for k, light in enumerate(scene.lights):
         rad = np.asarray(light.color) * light.intensity
         if light.kind == "ambient":
             col += ka[:, None] * base * rad
@@ -418,6 +429,10 @@ def shade(scene, patch, u, v, two_sided=True):
             d = np.asarray(light.position) - eye - p
             d2 = (d * d).sum(-1, keepdims=True)
             L, rad = d / np.sqrt(d2), rad / d2
+            if light.kind == "spot":
+                rad = rad * spot_falloff(light, -(L * np.asarray(light.direction)).sum(-1))[:, None]
+                if light.shadow is not None and occlusion is not None:
+                    rad = rad * occlusion(k, p + eye)[:, None]
         nl = (ns * L).sum(-1)
         lit = nl > 0
         R = 2 * nl[:, None] * ns - L

@@ -36,6 +36,7 @@ from .layout import check_layout
 from .records import HIT_RECORD
 from .scene import FLOAT32_MAX
 from .shade import shade, shading_args
+from .shadow import shadow_maps
 from .subdivide import RenderError, Subdivision, collect_counts, combine
 
 MAX_FRAME_BYTES_FRACTION = 0.5  # of the device's global memory, for the frame buffers
@@ -166,7 +167,7 @@ def _radiance_bound(scene):
     total, box = 0.0, None
     for light in scene.lights:
         r = max(light.color) * light.intensity
-        if light.kind == "point" and r > 0:
+        if light.kind in ("point", "spot") and r > 0:
             if box is None:
                 pts = scene.patches.reshape(-1, 3)
                 box = (pts.min(0), pts.max(0)) if len(pts) else (np.zeros(3), np.zeros(3))
@@ -325,6 +326,7 @@ class Renderer:
         if not abs(scene.camera.near) < FLOAT32_MAX:
             raise RenderError(f"{_at(scene, 'camera.near')}: {scene.camera.near:g} is beyond float32 range")
         dev = self.device
+        maps = shadow_maps(self, scene, options)   # first: each a render of its own
         plan, resolving = check_frame(scene, options, dev)
         atomic64 = _zbuffer_mode(dev, options)
         t0 = time.perf_counter()
@@ -387,7 +389,7 @@ class Renderer:
             world_g = cl.Buffer(ctx, mf.READ_ONLY, max(1, world_np.nbytes))
             if len(world_np):
                 events.append(("upload", cl.enqueue_copy(queue, world_g, world_np, is_blocking=False)))
-            shading = shading_args(ctx, scene, pieces, view, defines, options)
+            shading = shading_args(ctx, scene, pieces, view, defines, options, maps)
             area = area_buffers(self, surfaces(scene.patches)[pieces.patch], sw * band_rows) if defines["AA_AREA"] else {}
             cull = {}
             if defines["CULL"]:   # each piece's side (Scene.patch_cull), 0 where every patch shows both

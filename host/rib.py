@@ -21,13 +21,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .bases import BASES
+from .bases import BASES, BasisError, patch_count
 from .scene import SceneError, SceneWarning, scene_from_dict
 
 FLIP = np.diag([1.0, 1.0, -1.0, 1.0])  # RenderMan's left-handed camera space -> ours
 MAX_ARCHIVE_DEPTH = 16
 SKIPPED = {"ShadingRate", "Option", "Attribute", "Hider", "Displacement", "Atmosphere", "Interior", "Exterior",
-           "MakeTexture", "MakeShadow", "Illuminate", "Shutter", "PixelVariance", "Quantize", "ColorSamples",
+           "MakeTexture", "Illuminate", "Shutter", "PixelVariance", "Quantize", "ColorSamples",
            "DepthOfField", "Imager", "RelativeDetail", "ShadingInterpolation", "Matte", "Bound", "Detail",
            "DetailRange", "GeometricApproximation", "TextureCoordinates", "Sphere", "Cylinder", "Cone",
            "Disk", "Torus", "Paraboloid", "Hyperboloid", "Polygon", "GeneralPolygon", "PointsPolygons",
@@ -58,11 +58,36 @@ class RibWarning(SceneWarning):
 
 @dataclass
 class RibFrame:
-    """One frame of a RIB file: its number (FrameBegin's, else 1), the scene, and the displays
-    [(name, type, mode)] it asks for, names relative to the current folder."""
+    """One frame of a RIB file: its number (FrameBegin's, else 1), its scene (validated when read;
+    `scene` builds it again where it names shadow maps, which earlier frames may write), the
+    displays [(name, type, mode)] it asks for, names relative to the current folder, the map from
+    the RIB's world to the scene's (FLIP @ world-to-camera), and the MakeShadow requests
+    [(source, target, where)] to carry out before it renders."""
     number: int
-    scene: object
+    doc: dict
+    path: str
     displays: list = field(default_factory=list)
+    ours_from_rib: object = None
+    make_shadows: list = field(default_factory=list)
+    _scene: object = None
+
+    @property
+    def scene(self):
+        if self._scene is None:
+            self._scene = _build(self.doc, self.path, self.doc.get("_names", []))
+        return self._scene
+
+
+def _build(doc, path, names):
+    """scene_from_dict on a frame's document, its errors named by the RIB line of the object."""
+    doc = {k: v for k, v in doc.items() if k != "_names"}
+    try:
+        return scene_from_dict(doc, path=path, base_dir=os.path.dirname(path))
+    except SceneError as e:   # named by the request's line where it is an object's
+        m = re.search(r"objects\[(\d+)\](\.\S+)?: (.*)", str(e))
+        if not m:
+            raise RibError(f"{path}: {str(e).split(': ', 1)[-1]}") from None
+        raise RibError(f"{names[int(m.group(1))]}: {m.group(3)}") from None
 
 
 def tokens(text, path):
@@ -181,6 +206,7 @@ class _Reader:
         self.defining = None     # (handle, ctm at ObjectBegin, list) while in ObjectBegin/End
         self.coordsys = {}
         self.warned = set()
+        self.pending_shadows = []   # MakeShadow requests since the last frame
 
     def warn(self, where, message):
         warnings.warn(RibWarning(f"{where}: {message}"), stacklevel=3)
@@ -373,6 +399,11 @@ class _Reader:
             raise RibError(f"{where}: ReadArchive: cannot read {full}: no such file")
         self.read(full, depth + 1)
 
+    def r_MakeShadow(self, a, where, path, *_):
+        if len(a) < 2 or not all(isinstance(x, str) for x in a[:2]):
+            raise RibError(f"{where}: MakeShadow: expected a depth file and a shadow map name")
+        self.pending_shadows.append((a[0], a[1], where))
+
     def r_Declare(self, a, where, *_):
         if len(a) != 2 or not all(isinstance(x, str) for x in a):
             raise RibError(f"{where}: Declare: expected a name and a declaration")
@@ -474,9 +505,28 @@ class _Reader:
             src = np.array(_nums(p.get("from", [0.0, 0.0, 0.0]), where + ": from", 3))
             self.world["lights"].append({"type": "point", "color": color, "intensity": intensity,
                                          "position": (m[:3, :3] @ src + m[:3, 3]).tolist()})
+        elif name in ("spotlight", "shadowspot"):
+            src = np.array(_nums(p.get("from", [0.0, 0.0, 0.0]), where + ": from", 3))
+            dst = np.array(_nums(p.get("to", [0.0, 0.0, 1.0]), where + ": to", 3))
+            cone = math.degrees(_nums(p.get("coneangle", [math.radians(30.0)]), where + ": coneangle", 1)[0])
+            delta = math.degrees(_nums(p.get("conedeltaangle", [math.radians(5.0)]), where + ": conedeltaangle", 1)[0])
+            beam = _nums(p.get("beamdistribution", [2.0]), where + ": beamdistribution", 1)[0]
+            light = {"type": "spot", "color": color, "intensity": intensity,
+                     "position": (m[:3, :3] @ src + m[:3, 3]).tolist(), "look_at": (m[:3, :3] @ dst + m[:3, 3]).tolist(),
+                     "cone_angle": cone, "cone_delta": min(delta, cone), "beam_distribution": beam}
+            if name == "shadowspot":
+                names = p.get("shadowname", [""])
+                if not names or not isinstance(names[0], str) or not names[0]:
+                    raise RibError(f"{where}: LightSource \"shadowspot\": expected a \"shadowname\"")
+                samples = _nums(p.get("samples", [16.0]), where + ": samples", 1)[0]
+                light["shadow"] = {"map": os.path.abspath(names[0]), "samples": max(1, min(16, round(math.sqrt(samples)))),
+                                   "blur": _nums(p.get("blur", [0.0]), where + ": blur", 1)[0],
+                                   "bias": _nums(p.get("bias", [0.0]), where + ": bias", 1)[0],
+                                   "map_from_scene": np.linalg.inv(FLIP @ self.world["camera"]).tolist()}
+            self.world["lights"].append(light)
         else:
-            self.warn(where, f"LightSource {name!r} is not supported yet (ambientlight, distantlight, pointlight): "
-                             f"skipped")
+            self.warn(where, f"LightSource {name!r} is outside the subset (ambientlight, distantlight, pointlight, "
+                             f"spotlight, shadowspot): skipped")
 
     # -- geometry ------------------------------------------------------------------------------
     def _need_world(self, where, what):
@@ -575,8 +625,19 @@ class _Reader:
         obj = {"mesh": mesh.tolist(), "type": a[0], "periodic": [a[2] == "periodic", a[4] == "periodic"]}
         if a[0] == "bicubic":
             obj["basis"] = self._basis_json()
-        if "st" in p:
-            self.warn(where, "PatchMesh \"st\" is not read yet: the mesh's (u, v) spans it")
+        if "st" in p:   # varying: one (s, t) at each corner of the patch grid, u fastest
+            try:
+                (_, su), (_, sv) = self.attrs["basis"] if a[0] == "bicubic" else ((None, 1), (None, 1))
+                nup = patch_count(nu, su, a[2] == "periodic", a[0] == "bilinear")
+                nvp = patch_count(nv, sv, a[4] == "periodic", a[0] == "bilinear")
+            except BasisError as e:
+                raise RibError(f"{where}: {nu} x {nv} points: {e}") from None
+            cu, cv = nup + (a[2] != "periodic"), nvp + (a[4] != "periodic")
+            st = np.array(_nums(p["st"], where + ": st", 2 * cu * cv), dtype=np.float64).reshape(cv, cu, 2)
+            A, B = np.meshgrid(np.arange(nup), np.arange(nvp))
+            A, B = A.ravel(), B.ravel()
+            corners = [st[B % cv, A % cu], st[B % cv, (A + 1) % cu], st[(B + 1) % cv, A % cu], st[(B + 1) % cv, (A + 1) % cu]]
+            obj["st"] = np.stack(corners, 1).tolist()
         self._geometry(obj, where)
 
     # -- a frame -------------------------------------------------------------------------------
@@ -626,16 +687,20 @@ class _Reader:
         camera = {"eye": [0.0, 0.0, 0.0], "look_at": [0.0, 0.0, -1.0], "up": [0.0, 1.0, 0.0], "fov_y": fov}
         if o["near"] is not None:
             camera["near"] = o["near"]
-        doc = {"image": image, "camera": camera, "lights": lights, "materials": mats, "objects": objects}
-        try:
-            scene = scene_from_dict(doc, path=self.path, base_dir=os.path.dirname(self.path))
-        except SceneError as e:   # named by the request's line where it is an object's
-            m = re.search(r"objects\[(\d+)\](\.\S+)?: (.*)", str(e))
-            if not m:
-                raise RibError(f"{where}: {str(e).split(': ', 1)[-1]}") from None
-            raise RibError(f"{objects[int(m.group(1))]['name']}: {m.group(3)}") from None
+        doc = {"image": image, "camera": camera, "lights": lights, "materials": mats, "objects": objects,
+               "_names": [obj["name"] for obj in objects]}
         number = self.frame_number if self.frame_number is not None else len(self.frames) + 1
-        return RibFrame(number=number, scene=scene, displays=list(o["displays"]))
+        frame = RibFrame(number=number, doc=doc, path=self.path, displays=list(o["displays"]),
+                         ours_from_rib=FLIP @ w["camera"], make_shadows=self.pending_shadows)
+        self.pending_shadows = []
+        maps = [l for l in lights if "map" in l.get("shadow", {})]
+        if maps:   # validated now without the maps, which an earlier frame may only write when it renders
+            check = dict(doc, lights=[dict(l, shadow={k: v for k, v in l["shadow"].items() if k != "map"})
+                                      if "shadow" in l else l for l in lights])
+            _build(check, self.path, doc["_names"])
+        else:
+            frame._scene = _build(doc, self.path, doc["_names"])
+        return frame
 
 
 def read_rib(path):

@@ -78,14 +78,34 @@ class Camera:
 
 
 @dataclass(frozen=True)
-class Light:
-    """A light source; which of `to_light` and `position` is set depends on `kind`."""
+class Shadow:
+    """A spot light's shadow map (host/shadow.py): made by the renderer at `resolution` (map None)
+    or read from the file `map`; looked up by percentage-closer filtering of samples x samples
+    points over a square of 1 + blur * resolution texels, a point shadowed where its depth from the
+    light less `bias` (scene units) is beyond the map's."""
 
-    kind: str  # 'ambient' | 'distant' | 'point'
+    resolution: int = 512
+    bias: float = 0.0
+    blur: float = 0.0
+    samples: int = 4   # per axis
+    map: str | None = None
+    map_from_scene: tuple | None = None  # 4 x 4: the map file's world from the scene's (None: the same)
+
+
+@dataclass(frozen=True)
+class Light:
+    """A light source; which of `to_light`, `position` and the spot's keys are set depends on `kind`."""
+
+    kind: str  # 'ambient' | 'distant' | 'point' | 'spot'
     color: Vec3 = (1.0, 1.0, 1.0)  # each >= 0
     intensity: float = 1.0  # >= 0
     to_light: Vec3 | None = None  # distant only: unit vector from the surface towards the light
-    position: Vec3 | None = None  # point only (inverse-square falloff, done by the renderer)
+    position: Vec3 | None = None  # point and spot (inverse-square falloff, done by the renderer)
+    direction: Vec3 | None = None  # spot: unit vector of its axis, from the light outwards
+    cone_angle: float = 30.0  # spot: degrees from the axis to the cone's edge (RenderMan's coneangle)
+    cone_delta: float = 5.0  # spot: degrees over which the edge fades (conedeltaangle)
+    beam_distribution: float = 2.0  # spot: the falloff cos(angle)^beam_distribution towards the edge
+    shadow: Shadow | None = None  # spot: its shadow map, or none
 
 
 @dataclass(frozen=True)
@@ -138,7 +158,7 @@ class Scene:
     #                                      dP/du x dP/dv faces, -1 the other, 0 both; None: every patch 0
 
 
-LIGHT_KINDS = ("ambient", "distant", "point")
+LIGHT_KINDS = ("ambient", "distant", "point", "spot")
 DEFAULT_MATERIAL = Material(name="default")
 
 _TOP_KEYS = ("image", "camera", "lights", "materials", "objects")
@@ -148,8 +168,12 @@ _LIGHT_KEYS = {
     "ambient": ("type", "color", "intensity"),
     "distant": ("type", "color", "intensity", "to_light"),
     "point": ("type", "color", "intensity", "position"),
+    "spot": ("type", "color", "intensity", "position", "look_at", "cone_angle", "cone_delta", "beam_distribution",
+             "shadow"),
 }
-_LIGHT_REQUIRED = {"ambient": (), "distant": ("to_light",), "point": ("position",)}
+_LIGHT_REQUIRED = {"ambient": (), "distant": ("to_light",), "point": ("position",), "spot": ("position", "look_at")}
+_SHADOW_KEYS = ("resolution", "bias", "blur", "samples", "map", "map_from_scene")
+MAX_SHADOW_RESOLUTION = 8192
 _MATERIAL_KEYS = ("color", "ka", "kd", "ks", "specular_color", "exponent", "texture", "texture_wrap",
                   "texture_filter")
 _OBJECT_KEYS = ("name", "bpt", "patches", "mesh", "basis", "type", "periodic", "material", "transform", "st", "sides",
@@ -583,11 +607,45 @@ class _SceneReader:
             if direction is None:
                 raise _Invalid(_key(where, "to_light"), "must be a non-zero vector")
             to_light = tuple(float(c) for c in direction)
-        elif kind == "point":
+        elif kind in ("point", "spot"):
             position = _vec3(f["position"], _key(where, "position"))
             for k, x in enumerate(position):   # the device takes it (less the eye) in float32
                 _float32(x, _index(_key(where, "position"), k))
-        return Light(kind=kind, color=color, intensity=intensity, to_light=to_light, position=position)
+        if kind != "spot":
+            return Light(kind=kind, color=color, intensity=intensity, to_light=to_light, position=position)
+        direction = _unit(np.subtract(_vec3(f["look_at"], _key(where, "look_at")), position))
+        if direction is None:
+            raise _Invalid(_key(where, "look_at"), "must differ from position (the spot's axis)")
+        cone = _number(f.get("cone_angle", 30.0), _key(where, "cone_angle"), lo=0, lo_open=True, hi=89.0)
+        delta = _number(f.get("cone_delta", 5.0), _key(where, "cone_delta"), lo=0, hi=cone)
+        beam = _number(f.get("beam_distribution", 2.0), _key(where, "beam_distribution"), lo=0, hi=1e4)
+        shadow = self.shadow(f["shadow"], _key(where, "shadow")) if "shadow" in f else None
+        return Light(kind=kind, color=color, intensity=intensity, position=position,
+                     direction=tuple(float(c) for c in direction), cone_angle=cone, cone_delta=delta,
+                     beam_distribution=beam, shadow=shadow)
+
+    def shadow(self, value: Any, where: str) -> Shadow:
+        f = self.fields(value, where, _SHADOW_KEYS)
+        d = Shadow()
+        resolution = _integer(f.get("resolution", d.resolution), _key(where, "resolution"), lo=1)
+        if resolution > MAX_SHADOW_RESOLUTION:
+            raise _Invalid(_key(where, "resolution"), f"at most {MAX_SHADOW_RESOLUTION}, got {resolution}")
+        samples = _integer(f.get("samples", d.samples), _key(where, "samples"), lo=1)
+        if samples > 16:
+            raise _Invalid(_key(where, "samples"), f"at most 16 per axis, got {samples}")
+        path = None
+        if "map" in f:
+            name = _string(f["map"], _key(where, "map"))
+            path = os.path.join(self.base_dir, name)
+            if not os.path.isfile(path):
+                raise _Invalid(_key(where, "map"), f"no such file: {path}")
+        m = None
+        if "map_from_scene" in f:
+            m = _affine_matrix(f["map_from_scene"], _key(where, "map_from_scene"))
+            m = tuple(tuple(float(x) for x in row) for row in m)
+        return Shadow(resolution=resolution, bias=_number(f.get("bias", d.bias), _key(where, "bias"), lo=0),
+                      blur=_number(f.get("blur", d.blur), _key(where, "blur"), lo=0, hi=1), samples=samples, map=path,
+                      map_from_scene=m)
 
     def materials(self, value: Any) -> dict[str, Material]:
         obj = _object(value, "materials", "an object mapping names to materials")

@@ -8,6 +8,7 @@ from .device import KernelArgs, describe, kernel_work_group_limit
 from .frame import background
 from .records import MATERIAL
 from .subdivide import RenderError
+from .shadow import spot_records
 from .texture import device_textures, piece_st
 
 
@@ -36,9 +37,10 @@ def light_records(lights, eye):
     return ambient, packed
 
 
-def shading_args(ctx, scene, pieces, view, defines, options):
+def shading_args(ctx, scene, pieces, view, defines, options, maps=None):
     """The kernels' SHADING_ARGS (kernels/shading.h) for a frame, by parameter name: materials and
-    lights on the device, and where TEXTURE the textures (host/texture.py, kernels/texture.h)."""
+    lights on the device, where TEXTURE the textures (host/texture.py, kernels/texture.h), and where
+    N_SPOT the spot lights with their shadow maps (maps: host/shadow.py, shadow_maps)."""
     mf = cl.mem_flags
 
     def upload(array):
@@ -60,7 +62,12 @@ def shading_args(ctx, scene, pieces, view, defines, options):
                               f"the nearest filter (no table)")
         textures = dict(tex_info=upload(tex.info), texels=upload(tex.texels), tex_tables=upload(tex.tables),
                         tex_means=upload(tex.means), piece_st=upload(piece_st(scene, pieces)))
-    return dict(**textures, patch_material=upload(scene.patch_material[pieces.patch].astype(np.uint32)),
+    spots = {}
+    if defines["N_SPOT"]:
+        records, planes = spot_records(scene.lights, view.eye, maps or {})
+        spots = dict(spots=upload(records), n_spot=np.int32(sum(l.kind == "spot" for l in scene.lights)),
+                     shadow_maps=upload(planes))
+    return dict(**textures, **spots, patch_material=upload(scene.patch_material[pieces.patch].astype(np.uint32)),
                 materials=upload(material_records(scene.materials)), lights=upload(lights),
                 n_distant=np.int32(sum(l.kind == "distant" for l in scene.lights)),
                 n_point=np.int32(sum(l.kind == "point" for l in scene.lights)), ambient=ambient,

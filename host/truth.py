@@ -41,6 +41,7 @@ reaching behind the eye needs no special case; a root counts only if its depth Z
    found twice, from adjacent regions, is the same minimum); normal and colour are
    reference.surface_normal / reference.shade at that (patch, u, v).
 """
+import dataclasses
 from dataclasses import dataclass
 import sys
 import time
@@ -411,11 +412,37 @@ def cast_points(scene, width, height, sx, sy, progress=False):
         ray, patch, u, v, z = ray[first], patch[first], u[first], v[first], z[first]
         out["hit"][ray], out["z"][ray], out["patch"][ray] = True, z, patch
         out["uv"][ray] = np.stack([u, v], -1)
-        color, normal = shade(scene, patch, u, v, two_sided=True)
+        color, normal = shade(scene, patch, u, v, two_sided=True,
+                              occlusion=lambda k, pts: occlusion(scene, scene.lights[k], pts))
         out["normal"][ray], out["color"][ray] = normal, color
     out = {k: a.reshape(shape + a.shape[1:]) for k, a in out.items()}
     out["stats"] = stats
     return out
+
+
+SHADOW_RAY_RASTER = 256   # the raster the shadow rays are cast in (any: the rays go through the points; it sizes the buckets)
+
+
+def occlusion(scene, light, points):
+    """The fraction (0 or 1) of a spot light reaching world points (N, 3), by a shadow ray each: a
+    ray cast from the light through the point (this module's exact cast, the camera at the light)
+    reaches it unless it meets a surface nearer along the light's axis (by more than 1e-7 of the
+    depth: the point's own surface meets it there)."""
+    from .shadow import light_camera
+    pts = np.asarray(points, dtype=np.float64)
+    cam = light_camera(light)
+    n = SHADOW_RAY_RASTER
+    view = make_view(cam, n, n)
+    X, Y, W = view.raster_from_world @ np.concatenate([pts, np.ones((len(pts), 1))], 1).T
+    ahead = W > cam.near
+    lit = np.ones(len(pts))
+    if ahead.any():
+        with np.errstate(all="ignore"):
+            sx, sy = X[ahead] / W[ahead], Y[ahead] / W[ahead]
+        from_light = dataclasses.replace(scene, camera=cam, lights=())
+        r = cast_points(from_light, n, n, sx, sy)
+        lit[ahead] = np.where(r["hit"] & (r["z"] < W[ahead] * (1.0 - 1e-7)), 0.0, 1.0)
+    return lit
 
 
 def _grid(width, height):

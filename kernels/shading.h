@@ -25,7 +25,9 @@
      JITTER        0|1   stratified samples: sample (i, j) of the sample grid at (i + sample_jitter(i,
                          j, 0), j + sample_jitter(i, j, 1)), else at (i + 0.5, j + 0.5)
      TEXTURE, TEXTURE_AREA, TEXTURE_MIP  0|1  textures, their summed-area tables and their
-                         pyramids (texture.h), each where a material the scene uses needs it */
+                         pyramids (texture.h), each where a material the scene uses needs it
+     N_SPOT        int   spot lights (spots[]: host/shadow.py, spot_records); -1: the argument n_spot
+     SHADOWS       0|1   some spot light has a shadow map (shadow_maps[]): percentage-closer lookups */
 #ifndef PATCHCL_SHADING_H
 #define PATCHCL_SHADING_H
 
@@ -39,6 +41,11 @@
 #else
 #define LIGHTS_POINT N_POINT
 #endif
+#if N_SPOT < 0
+#define LIGHTS_SPOT (sh->n_spot)
+#else
+#define LIGHTS_SPOT N_SPOT
+#endif
 
 /* What shading reads, the same for every pixel of the frame (kernel arguments SHADING_ARGS). */
 #define SHADING_ARGS                                                                                  \
@@ -49,10 +56,20 @@
     float4 ambient,                          /* sum of the ambient lights (colour * intensity) */    \
     float focal,                             /* focal length in pixels */                             \
     float4 right, float4 up, float4 back     /* camera axes in world space (camera_from_world rows) */ \
-    TEXTURE_ARGS
+    TEXTURE_ARGS SPOT_ARGS
 #define SHADING_FROM_ARGS(width, height)                                                              \
     {patch_material, materials, lights, n_distant, n_point, ambient, focal, 0.5f * (float)(width),    \
-     0.5f * (float)(height), right, up, back TEXTURE_FROM_ARGS}
+     0.5f * (float)(height), right, up, back TEXTURE_FROM_ARGS SPOT_FROM_ARGS}
+#if N_SPOT != 0  /* spot lights, and their shadow maps */
+#define SPOT_ARGS                                                                                     \
+    , __global const float* spots,           /* in: SPOT_FLOATS a spot light (host/shadow.py) */       \
+    int n_spot,                              /* spot lights, read where N_SPOT is -1 */               \
+    __global const float* shadow_maps        /* in: every map's depths, row by row */
+#define SPOT_FROM_ARGS , spots, n_spot, shadow_maps
+#else
+#define SPOT_ARGS
+#define SPOT_FROM_ARGS
+#endif
 #if TEXTURE  /* texture.h */
 #define TEXTURE_ARGS                                                                                  \
     , __global const uint* tex_info,         /* in: 8 a material (host/texture.py: DeviceTextures) */  \
@@ -81,7 +98,16 @@ typedef struct {
     __global const float4* means;
     __global const float* piece_st;
 #endif
+#if N_SPOT != 0
+    __global const float* spots;
+    int n_spot;
+    __global const float* shadow_maps;
+#endif
 } shading;
+
+#define LANE_COUNT ((int)(sizeof(lanes) / sizeof(float)))
+typedef union { lanes v; float f[LANE_COUNT]; } lane_floats;  /* a lane's value each (gathers) */
+typedef union { lane_mask v; int i[LANE_COUNT]; } lane_ints;
 
 /* The outputs, [row][column] arrays (kernel arguments OUTPUT_ARGS; host/shade.py allocates only
    those asked for). */
@@ -259,6 +285,55 @@ inline lanes specular_power(lanes rv, float e)
 #endif
 }
 
+#if N_SPOT != 0
+#define SPOT_FLOATS 32  /* host/shadow.py: spot_records */
+/* RenderMan's spotlight at cos(angle from the axis) c: c^beamdistribution, faded from the cone's
+   edge inwards by smoothstep(cos(coneangle), cos(coneangle - conedeltaangle), c); 0 outside. */
+inline lanes spot_falloff(__global const float* r, lanes c)
+{
+    lane_mask inside = isgreater(c, (lanes)r[7]);
+    lanes cc = select((lanes)1.0f, c, inside);
+    lanes fade = r[11] > r[7] ? smoothstep((lanes)r[7], (lanes)r[11], cc) : (lanes)1.0f;
+    return select((lanes)0.0f, exp2(r[3] * log2(cc)) * fade, inside);
+}
+
+#if SHADOWS
+/* The fraction of a spot's light that reaches points P (eye-relative world) through its shadow map
+   (percentage-closer filtering): k x k points over a square of 1 + blur texels around each point's
+   place in the map, each lit where the map's depth there is at least the point's less the bias (or
+   it falls outside the map); 1 where the spot has no map, or in the lanes not `live`. */
+inline lanes shadow_lit(__global const float* maps, __global const float* r, lanes3 P, lane_mask live)
+{
+    uint n = as_uint(r[13]);
+    if (n == 0u) return (lanes)1.0f;
+    __global const float* m = r + 16;
+    lanes x = m[0] * P.x + m[1] * P.y + m[2] * P.z + m[3];
+    lanes y = m[4] * P.x + m[5] * P.y + m[6] * P.z + m[7];
+    lanes w = m[8] * P.x + m[9] * P.y + m[10] * P.z + m[11];
+    lane_floats X = {x / w}, Y = {y / w}, D = {w - r[14]}, LIT;
+    lane_ints LIVE = {live & isgreater(w, (lanes)0.0f)};
+    __global const float* z = maps + as_uint(r[12]);
+    int k = (int)as_uint(r[28]);
+    float side = 1.0f + r[15], step = side / (float)k, fn = (float)n;
+    for (int l = 0; l < LANE_COUNT; ++l) {
+        if (!LIVE.i[l] || !isfinite(X.f[l] + Y.f[l])) {
+            LIT.f[l] = 1.0f;
+            continue;
+        }
+        int lit = 0;
+        for (int b = 0; b < k; ++b)
+            for (int a = 0; a < k; ++a) {
+                float px = X.f[l] + ((float)a + 0.5f) * step - 0.5f * side, py = Y.f[l] + ((float)b + 0.5f) * step - 0.5f * side;
+                bool inside = px >= 0.0f && py >= 0.0f && px < fn && py < fn;
+                lit += !inside || z[(uint)py * n + (uint)px] >= D.f[l];
+            }
+        LIT.f[l] = (float)lit / (float)(k * k);
+    }
+    return LIT.v;
+}
+#endif
+#endif
+
 /* One light's diffuse and specular terms, L the unit vector to the light, radiance its colour
    times intensity (over d^2 for a point light). */
 #if TEXTURE
@@ -288,8 +363,9 @@ inline lanes3 phong(lanes3 n, lanes3 V, lanes3 L, lanes3 radiance, const materia
 
 /* The colour of surface points P (eye at the origin) with unit normal n (unflipped) of material m:
    ka color ambient + sum over lights of kd color (N.L) + ks specular_color (R.V)^exponent, color
-   times the texture's factor tex where TEXTURE. */
-inline lanes3 shade_points(const shading* sh, const material* m, lanes3 P, lanes3 n, lanes3 tex)
+   times the texture's factor tex where TEXTURE; spot lights as RenderMan's spotlight, through
+   their shadow maps in the `live` lanes. */
+inline lanes3 shade_points(const shading* sh, const material* m, lanes3 P, lanes3 n, lanes3 tex, lane_mask live)
 {
     lanes3 V = normalize3((lanes3){-P.x, -P.y, -P.z});
 #if TWO_SIDED
@@ -317,6 +393,22 @@ inline lanes3 shade_points(const shading* sh, const material* m, lanes3 P, lanes
                          (lanes3){radiance.x / d2, radiance.y / d2, radiance.z / d2}, m, base, spec_color);
         col.x += c.x; col.y += c.y; col.z += c.z;
     }
+#if N_SPOT != 0
+    for (int k = 0; k < LIGHTS_SPOT; ++k) {
+        __global const float* r = sh->spots + SPOT_FLOATS * k;
+        float3 radiance = vload3(0, r), q = vload3(0, r + 4), axis = vload3(0, r + 8);
+        lanes3 d = {q.x - P.x, q.y - P.y, q.z - P.z};
+        lanes d2 = dot3(d, d), rl = rsqrt(d2);
+        lanes3 L = {d.x * rl, d.y * rl, d.z * rl};
+        lanes atten = spot_falloff(r, -(L.x * axis.x + L.y * axis.y + L.z * axis.z)) / d2;
+#if SHADOWS
+        atten *= shadow_lit(sh->shadow_maps, r, P, live & isgreater(atten, (lanes)0.0f));
+#endif
+        lanes3 c = phong(n, V, L, (lanes3){radiance.x * atten, radiance.y * atten, radiance.z * atten}, m, base,
+                         spec_color);
+        col.x += c.x; col.y += c.y; col.z += c.z;
+    }
+#endif
     return col;
 }
 
@@ -407,7 +499,7 @@ inline lanes3 shade_hit(const shading* sh, const material* m, shading_hit h)
 #else
     lanes3 tex = {(lanes)1.0f, (lanes)1.0f, (lanes)1.0f};
 #endif
-    return shade_points(sh, m, h.P, h.n, tex);
+    return shade_points(sh, m, h.P, h.n, tex, h.live);
 }
 
 #endif

@@ -29,9 +29,7 @@
 #define FILTER_EWA 3u
 #define EWA_MAX_ANISOTROPY 8.0f  /* pbrt-v4's default */
 
-#define TEXTURE_LANES ((int)(sizeof(lanes) / sizeof(float)))
-typedef union { lanes v; float f[TEXTURE_LANES]; } lane_floats;  /* a lane's value each */
-typedef union { lane_mask v; int i[TEXTURE_LANES]; } lane_ints;
+#define TEXTURE_LANES LANE_COUNT  /* shading.h: lane_floats, lane_ints */
 
 /* The texel at integer (i, j) of a w x h image at `texels`, by the wrap mode; 0 outside (black). */
 inline float3 texel_at(__global const float4* texels, int w, int h, int i, int j, uint wrap)

@@ -216,3 +216,77 @@ def test_cli_renders_every_frame_to_its_displays(tmp_path):
     p = subprocess.run([sys.executable, "-m", "patchcl", "render", "two.rib", "-o", "x.png"], cwd=tmp_path,
                        capture_output=True, text=True, timeout=300)
     assert p.returncode == 2 and "2 frames" in p.stderr and not (tmp_path / "x.png").exists()
+
+
+SHADOW_RIB = """# frame 1: the depth from the light ("zfile"); MakeShadow; frame 2: the picture under a shadowspot
+FrameBegin 1
+  Display "light.z" "zfile" "z"
+  Format 256 256 1
+  Projection "perspective" "fov" 75
+  Rotate -90 1 0 0
+  Translate 0 -4 0
+  WorldBegin
+    Patch "bilinear" "P" [-4 0 -4  4 0 -4  -4 0 4  4 0 4]
+    Patch "bilinear" "P" [-1 1.2 -0.4  1 1.2 -0.4  -1 1.2 1.6  1 1.2 1.6]
+  WorldEnd
+FrameEnd
+MakeShadow "light.z" "light.shd"
+FrameBegin 2
+  Display "picture.exr" "file" "rgba"
+  Format 80 80 1
+  Projection "perspective" "fov" 45
+  Rotate -36.87 1 0 0
+  Translate 0 -6 8
+  WorldBegin
+    LightSource "shadowspot" 1 "intensity" [16] "from" [0 4 0] "to" [0 0 0] "coneangle" [0.6] "shadowname" ["light.shd"] "bias" [0.01] "samples" [1]
+    Surface "matte"
+    Patch "bilinear" "P" [-4 0 -4  4 0 -4  -4 0 4  4 0 4]
+    Patch "bilinear" "P" [-1 1.2 -0.4  1 1.2 -0.4  -1 1.2 1.6  1 1.2 1.6]
+  WorldEnd
+FrameEnd
+"""
+
+
+def test_shadowspot_from_a_zfile_frame_matches_the_shadow_rays(tmp_path):
+    """RenderMan's way: a frame from the light writes a "zfile", MakeShadow makes it the map, and a
+    shadowspot of the next frame reads it (its projection carried from the first frame's world to
+    the second's). The shadowed floor pixels (lit by the cone without the shadow, black with it)
+    are the float64 truth's, which casts a shadow ray per sample, but within a ring of its outline."""
+    import subprocess, sys, dataclasses
+    import OpenImageIO as oiio
+    import patchcl.truth as truth
+    from conftest import _ring, boundary
+    (tmp_path / "shadow.rib").write_text(SHADOW_RIB)
+    p = subprocess.run([sys.executable, "-m", "patchcl", "render", "shadow.rib", "-q"], cwd=tmp_path,
+                       capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    color = oiio.ImageBuf(str(tmp_path / "picture.exr")).get_pixels(oiio.FLOAT)[..., :3]
+    import os
+    cwd = os.getcwd()
+    os.chdir(tmp_path)
+    try:
+        scene = read_rib(tmp_path / "shadow.rib")[1].scene
+    finally:
+        os.chdir(cwd)
+    unshadowed = dataclasses.replace(scene, lights=(dataclasses.replace(scene.lights[0], shadow=None),))
+    lit = patchcl.render(unshadowed, patchcl.RenderOptions(aovs=("uv",)))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        t = truth.cast(scene)
+    cone = (lit.patch == 0) & (t.patch == 0) & (lit.color.max(-1) > 0.05)
+    dark, dark_t = cone & (color.max(-1) < 1e-3), cone & (t.color.max(-1) < 1e-3)
+    assert dark_t.sum() > 100 and (cone & ~dark_t).sum() > 100
+    mismatch = dark ^ dark_t
+    assert _ring(boundary(dark_t))[mismatch].all(), np.argwhere(mismatch & ~_ring(boundary(dark_t)))[:5].tolist()
+
+
+def test_patchmesh_st_is_varying_per_patch_corner(tmp_path):
+    """A 7 x 4 Bezier PatchMesh (2 x 1 patches) with st at its 3 x 2 patch corners, u fastest: each
+    patch's corners (u, v) = 00, 10, 01, 11 get their own."""
+    pts = " ".join(f"{i} {j} 0" for j in range(4) for i in range(7))
+    st = "0 0  0.5 0.1  1 0.2  0 1  0.5 0.9  1 0.8"
+    (tmp_path / "m.rib").write_text(f'WorldBegin\nTranslate 0 0 5\nPatchMesh "bicubic" 7 "nonperiodic" 4 "nonperiodic" '
+                                    f'"P" [{pts}] "st" [{st}]\nWorldEnd\n')
+    (frame,) = read_rib(tmp_path / "m.rib")
+    np.testing.assert_allclose(frame.scene.patch_st, [[[0, 0], [0.5, 0.1], [0, 1], [0.5, 0.9]],
+                                                      [[0.5, 0.1], [1, 0.2], [0.5, 0.9], [1, 0.8]]])

@@ -24,6 +24,7 @@ Cases (8x8 to 24x24 pixels; the worklist budget is 1 MiB unless said, see BUDGET
   collapsed          a cone-like patch with its u = 0 edge collapsed to the apex, 16x16
   empty              a scene with no patches, 8x8
   sides              the teapot with "sides": 1 (CULL), refine; sides-gpu: atomic leaf writes
+  spot               a card over a floor under a spot with a 16x16 shadow map; spot-gpu: atomic
   selftest           not a render: a kernel with an out-of-bounds write and one with a data race
 Exit status 1 if any case raised (its line says FAILED and why).
 """
@@ -116,6 +117,7 @@ def cases():
         "texture": (lambda: patchcl.load_scene(TEAPOT.parent / "teapot_photo.json"),
                     dict(width=16, height=16, aovs=("uv",))),
         "sides": (one_sided_teapot, dict(width=16, height=16, refine=True)),
+        "spot": (spot_scene, dict(width=16, height=16)),
     }
 
 
@@ -123,7 +125,18 @@ DEFAULT_CASES = ["layout", "teapot", "two-pass", "chunked", "chunked-2p", "light
                  "refine", "refine-leaf", "casteljau", "catmull", "near", "near-refine", "degenerate",
                  "degenerate-refine", "collapsed", "empty", "teapot-gpu", "chunked-gpu", "refine-gpu", "tiles", "aa", "aa-gpu",
                  "bands", "bands-gpu", "area", "area-tiles", "texture", "texture-gpu", "texture-nearest",
-                 "texture-ewa", "sides", "sides-gpu"]
+                 "texture-ewa", "sides", "sides-gpu", "spot", "spot-gpu"]
+
+
+def spot_scene():
+    """A card over a floor under a spot light with a 16 x 16 shadow map (N_SPOT, SHADOWS)."""
+    floor = flat_patch([(-4, -4, 0), (4, -4, 0), (-4, 4, 0), (4, 4, 0)])
+    card = flat_patch([(-0.7, -0.7, 1.2), (0.7, -0.7, 1.2), (-0.7, 0.7, 1.2), (0.7, 0.7, 1.2)])
+    return patchcl.scene_from_dict({
+        "camera": {"eye": [0, -7, 6], "look_at": [0, 0, 0], "up": [0, 0, 1], "fov_y": 45},
+        "lights": [{"type": "spot", "position": [0.5, 0.3, 4], "look_at": [0, 0, 0], "intensity": 16,
+                    "shadow": {"resolution": 16, "bias": 0.01, "samples": 2, "blur": 0.05}}],
+        "objects": [{"patches": [floor.tolist(), card.tolist()]}]})
 
 
 def one_sided_teapot():
@@ -161,7 +174,8 @@ VARIANT_CASES = {"teapot-gpu": ("teapot", {"leaf_writes": "atomic"}, None),
                  "texture-gpu": ("texture", {"leaf_writes": "atomic"}, None),
                  "texture-nearest": ("texture", {"texture_filter": "nearest", "samples": 2}, None),
                  "texture-ewa": ("texture", {"texture_filter": "ewa"}, None),
-                 "sides-gpu": ("sides", {"leaf_writes": "atomic"}, None)}
+                 "sides-gpu": ("sides", {"leaf_writes": "atomic"}, None),
+                 "spot-gpu": ("spot", {"leaf_writes": "atomic"}, None)}
 
 
 def render_case(name, device=None):
