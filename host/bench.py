@@ -20,6 +20,7 @@ import argparse
 import dataclasses
 import importlib.resources
 import json
+import math
 import os
 import shlex
 import shutil
@@ -29,6 +30,8 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+
+import numpy as np
 
 from . import memory
 from .options import RenderOptions, add_flags, command_fields, from_args
@@ -111,6 +114,11 @@ def add_arguments(parser):
     parser.add_argument("--peer-dir", default=None, metavar="DIR",
                         help="the peers folder (default: PATCHCL_PEER_DIR, else ../shared/peers next to "
                              "the project)")
+    parser.add_argument("--rib-parse", type=int, default=0, metavar="PATCHES",
+                        help="also write a RIB file of about PATCHES bicubic patches (copies of the scene's, each "
+                             "a Patch request in its own AttributeBegin with a Translate), time reading it "
+                             "(patchcl.rib.read_rib) against rendering it at the first size, and report the ratio "
+                             "(default: 0, off; the issue's check is 10000)")
     parser.add_argument("-q", "--quiet", action="store_true", help="no progress lines on stderr")
     add_flags(parser, "bench", prefix="render option: ")
     return parser
@@ -437,6 +445,42 @@ def run_peer(python, script, bpt, level, w, h, reps, warmup, prefix, timeout=300
         return None, f"unreadable peer output: {p.stdout.strip()[-200:]!r}"
 
 
+def bench_rib_parse(scene, args, base):
+    """Read a RIB file of about args.rib_parse patches (the scene's in a grid of copies) and render
+    what it read at the first size: the times (minimum of args.runs) and their ratio."""
+    import patchcl
+    from .rib import read_rib
+    copies = max(1, -(-args.rib_parse // max(1, len(scene.patches))))
+    side = math.ceil(math.sqrt(copies))
+    size = np.ptp(scene.patches.reshape(-1, 3), axis=0) if len(scene.patches) else np.ones(3)
+    lines = ['Format 64 64 1', 'Projection "perspective" "fov" 40',
+             f'Translate 0 0 {3.0 * side * float(size.max()):.6g}', 'WorldBegin',
+             'LightSource "distantlight" 1 "from" [0 0 -1] "to" [0 0 0]', 'Surface "plastic"']
+    for k in range(copies):
+        x, y = (k % side - side / 2) * 1.2 * float(size[0]), (k // side - side / 2) * 1.2 * float(size[1])
+        lines += ["AttributeBegin", f"Translate {x:.6g} {y:.6g} 0"]
+        for p in scene.patches:
+            pts = " ".join(f"{c:.9g}" for c in p.transpose(1, 0, 2).ravel())   # u fastest
+            lines.append(f'Patch "bicubic" "P" [{pts}]')
+        lines.append("AttributeEnd")
+    lines.append("WorldEnd")
+    with tempfile.TemporaryDirectory() as d:
+        path = Path(d) / "many.rib"
+        path.write_text("\n".join(lines) + "\n")
+        parse = []
+        for _ in range(args.runs):
+            t0 = time.perf_counter()
+            (frame,) = read_rib(path)
+            parse.append(1e3 * (time.perf_counter() - t0))
+        w, h = args.sizes[0]
+        opts = dataclasses.replace(base, width=w, height=h)
+        patchcl.render(frame.scene, opts)
+        renders = [patchcl.render(frame.scene, opts).stats.total_ms for _ in range(args.runs)]
+        _say(args, f"RIB of {len(frame.scene.patches)} patches: read {min(parse):.0f} ms, rendered {min(renders):.0f} ms")
+        return {"patches": int(len(frame.scene.patches)), "bytes": path.stat().st_size, "size": f"{w}x{h}",
+                "parse_ms_min": min(parse), "render_ms_min": min(renders), "ratio": min(parse) / min(renders)}
+
+
 def _ours_block(scene, row, base, w, h, args):
     """Totals (ms) of args.runs renders of one size on one bench row's device, with the options of
     its timed renders (bench_device: specialised under --specialise-compare)."""
@@ -542,6 +586,8 @@ def bench(scene, args, base):
             continue
         report["devices"].append(row)
         results.update({(spec, size): r for size, r in res.items()})
+    if args.rib_parse:
+        report["rib_parse"] = bench_rib_parse(scene, args, base)
     if args.peers:      # right after our runs, so that the ratios come from runs close in time
         report["peers"] = bench_peers(scene, args, base, [d for d in report["devices"] if "sizes" in d], results)
     for row in report["devices"]:
@@ -669,4 +715,9 @@ def markdown(report):
                     L.append(f"| | {e['level']} | peer warning: {e['warning']} |")
         if "error" in peers:
             L += ["", f"peer: {peers['error']}; skipped" + (" the rest" if peers["runs"] else "")]
+    if "rib_parse" in report:
+        r = report["rib_parse"]
+        L += ["", f"RIB input: a file of {r['patches']} patches ({r['bytes'] / 2**20:.1f} MiB) read in "
+                  f"{r['parse_ms_min']:.0f} ms, rendered at {r['size']} in {r['render_ms_min']:.0f} ms: reading is "
+                  f"{r['ratio']:.2f}x the render (minimum of the runs)"]
     return "\n".join(L)

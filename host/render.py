@@ -470,6 +470,10 @@ class Renderer:
             if hit.any():
                 rect = pieces.rect[piece[hit]]
                 uv[hit] = rect[:, :2] + rect[:, 2:] * puv[hit][:, 1:].astype(np.float64)
+        gain, gamma = scene.exposure
+        if (gain, gamma) != (1.0, 1.0):   # RenderMan's Exposure, on the resolved colour (sign kept: filter lobes)
+            c = images["color"]
+            np.copyto(c, np.sign(c) * np.abs(np.float32(gain) * c) ** np.float32(1.0 / gamma))
         return RenderResult(color=images["color"], alpha=images["alpha"],
                             z=images["depth"], normal=images.get("normal"), patch=patch, uv=uv, stats=stats,
                             view=view, aovs=options.aovs, scene_path=scene.path)

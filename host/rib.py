@@ -44,8 +44,11 @@ FILTERS = {"box": "box", "triangle": "triangle", "gaussian": "gaussian", "catmul
            "separable-catmull-rom": "catmull-rom", "mitchell": "mitchell", "lanczos": "lanczos",
            "sinc": "lanczos"}
 SURFACES = ("constant", "matte", "plastic", "paintedplastic", "metal")
-_TOKEN = re.compile(r'\s+|#[^\n]*|"((?:[^"\\]|\\.)*)"|(\[)|(\])|([-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?)(?![A-Za-z_])'
-                    r'|([A-Za-z_][A-Za-z0-9_]*)')
+_SPACE = r'(?:\s+|#[^\n]*)*'   # whitespace and comments, taken with the token after them
+_TOKEN = re.compile(_SPACE + r'(?:"((?:[^"\\]|\\.)*)"|\[([^\]\["#]*)\]|(\[)|(\])'
+                    r'|([-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?)(?![A-Za-z_0-9.])|([A-Za-z_][A-Za-z0-9_]*))')
+_TRAILING = re.compile(_SPACE + r'$')
+_NUMBER = r'[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?'
 
 
 class RibError(SceneError):
@@ -91,26 +94,40 @@ def _build(doc, path, names):
 
 
 def tokens(text, path):
-    """(kind, value, line) for each token: 'req' a request name, 'str', 'num', '[' and ']'."""
-    out, line, pos = [], 1, 0
-    while pos < len(text):
-        m = _TOKEN.match(text, pos)
-        if not m:
-            raise RibError(f"{path}:{line}: unexpected {text[pos]!r}")
-        s, lb, rb, num, word = m.groups()
-        if s is not None:
-            out.append(("str", re.sub(r"\\(.)", lambda e: {"n": "\n", "t": "\t"}.get(e.group(1), e.group(1)), s), line))
-        elif lb:
-            out.append(("[", None, line))
-        elif rb:
-            out.append(("]", None, line))
-        elif num is not None:
-            out.append(("num", float(num), line))
-        elif word is not None:
-            out.append(("req", word, line))
-        line += m.group(0).count("\n")
+    """(kind, value, line) for each token: 'req' a request name, 'str', 'num', 'arr' (an array of
+    numbers only, its values), '[' and ']' (an array holding strings)."""
+    out, pos, starts = [], 0, []
+    match = _TOKEN.match
+    while True:
+        m = match(text, pos)
+        if m is None:
+            break
         pos = m.end()
-    return out
+        k = m.lastindex
+        starts.append(m.start(k))
+        v = m.group(k)
+        if k == 2:   # an array without strings: its numbers at once
+            try:
+                out.append(("arr", np.array(v.split(), dtype=np.float64), 0))
+            except ValueError:
+                bad = next(x for x in v.split() if not re.fullmatch(_NUMBER, x))
+                raise RibError(f"{path}:{text.count(chr(10), 0, m.start(k) + v.find(bad)) + 1}: {bad!r} is not a "
+                               f"number") from None
+        elif k == 1:
+            out.append(("str", re.sub(r"\\(.)", lambda e: {"n": "\n", "t": "\t"}.get(e.group(1), e.group(1)), v), 0))
+        elif k == 5:
+            out.append(("num", float(v), 0))
+        elif k == 6:
+            out.append(("req", v, 0))
+        else:
+            out.append(("[" if k == 3 else "]", None, 0))
+    if pos < len(text) and not _TRAILING.match(text, pos):
+        pos = re.compile(_SPACE).match(text, pos).end()
+        raise RibError(f"{path}:{text.count(chr(10), 0, pos) + 1}: unexpected {text[pos]!r}")
+    newlines = np.flatnonzero(np.frombuffer(text.encode("utf-8", "surrogatepass"), np.uint8) == 10) if text.isascii() \
+        else np.array([i for i, c in enumerate(text) if c == "\n"], dtype=np.int64)
+    lines = np.searchsorted(newlines, np.asarray(starts, dtype=np.int64)) + 1
+    return [(kind, value, int(line)) for (kind, value, _), line in zip(out, lines.tolist())]
 
 
 def requests(toks, path):
@@ -119,14 +136,16 @@ def requests(toks, path):
     while k < len(toks):
         kind, name, line = toks[k]
         if kind != "req":
-            raise RibError(f"{path}:{line}: expected a request, got {'an array' if kind == '[' else repr(name)}")
+            raise RibError(f"{path}:{line}: expected a request, got {'an array' if kind in ('[', 'arr') else repr(name)}")
         k += 1
         args = []
         while k < len(toks) and toks[k][0] != "req":
             kind, value, vline = toks[k]
             if kind == "]":
                 raise RibError(f"{path}:{vline}: ']' without '['")
-            if kind == "[":
+            if kind == "arr":
+                args.append(value)
+            elif kind == "[":
                 arr, k = [], k + 1
                 while k < len(toks) and toks[k][0] in ("num", "str"):
                     arr.append(toks[k][1])
@@ -148,16 +167,18 @@ def _params(args, where):
     for name, value in zip(args[::2], args[1::2]):
         if not isinstance(name, str):
             raise RibError(f"{where}: expected a parameter name, got {value!r}")
-        out[name.split()[-1]] = value if isinstance(value, list) else [value]
+        out[name.split()[-1]] = value if isinstance(value, (list, np.ndarray)) else [value]
     return out
 
 
 def _nums(value, where, count=None, what="numbers"):
-    if not isinstance(value, list) or not all(isinstance(x, float) for x in value):
+    """value, checked to be count finite numbers: an array token (a float64 array) or a list."""
+    arr = value if isinstance(value, np.ndarray) else np.asarray(value) if isinstance(value, list) else None
+    if arr is None or (arr.dtype != np.float64 and len(value)):   # a string among them, or not a list
         raise RibError(f"{where}: expected {what}")
     if count is not None and len(value) != count:
         raise RibError(f"{where}: expected {count} {what}, got {len(value)}")
-    if not all(math.isfinite(x) for x in value):
+    if not np.isfinite(arr).all():
         raise RibError(f"{where}: {what} must be finite")
     return value
 
@@ -174,6 +195,10 @@ def _rotation(angle, axis):
                  [y * x * (1 - c) + z * s, c + y * y * (1 - c), y * z * (1 - c) - x * s],
                  [z * x * (1 - c) - y * s, z * y * (1 - c) + x * s, c + z * z * (1 - c)]]
     return m
+
+
+def _same(a, b):
+    return a == b if not isinstance(a, np.ndarray) else np.array_equal(a, b)
 
 
 def _our_orientation(orientation, object_to_camera):
@@ -194,7 +219,7 @@ class _Reader:
         self.path = path
         self.frames = []
         self.options = {"format": (640, 480, 1.0), "fov": 90.0, "near": None, "screen": None, "aspect": None,
-                        "displays": [], "samples": None, "filter": None}
+                        "displays": [], "samples": None, "filter": None, "exposure": None}
         self.option_stack = []
         self.ctm = np.eye(4)
         self.attrs = {"color": (1.0, 1.0, 1.0), "surface": ("matte", {}), "basis": (BASES["bezier"], BASES["bezier"]),
@@ -207,6 +232,7 @@ class _Reader:
         self.coordsys = {}
         self.warned = set()
         self.pending_shadows = []   # MakeShadow requests since the last frame
+        self._ours = None           # (CTM, its transform to our world): _to_ours
 
     def warn(self, where, message):
         warnings.warn(RibWarning(f"{where}: {message}"), stacklevel=3)
@@ -314,8 +340,9 @@ class _Reader:
 
     def r_Exposure(self, a, where, *_):
         gain, gamma = _nums(a, where, 2)
-        if (gain, gamma) != (1.0, 1.0):
-            self.warn(where, f"Exposure {gain:g} {gamma:g} is not applied (linear output)")
+        if not (gain > 0 and gamma > 0):
+            raise RibError(f"{where}: Exposure: gain and gamma must be > 0, got {gain:g} {gamma:g}")
+        self.options["exposure"] = [gain, gamma]
 
     # -- blocks ------------------------------------------------------------------------------
     def _push(self, kind, where):
@@ -534,7 +561,12 @@ class _Reader:
             raise RibError(f"{where}: {what} outside WorldBegin/WorldEnd")
 
     def _material(self, where):
-        """The current attributes as a JSON material (docs/scene-format.md, "RIB input")."""
+        """The current attributes as a JSON material (docs/scene-format.md, "RIB input"): one dict
+        while they stay as they are (the cache goes with the attributes)."""
+        key = (self.attrs["surface"], self.attrs["color"])
+        cached = self.attrs.get("_material")
+        if cached is not None and cached[0] == key:
+            return cached[1]
         shader, p = self.attrs["surface"]
         color = list(self.attrs["color"])
         def num(key, default):
@@ -551,18 +583,32 @@ class _Reader:
                 m["texture"] = p["texturename"][0]
         elif shader == "metal":
             m.update(ks=num("Ks", 1.0), exponent=1.0 / max(num("roughness", 0.1), 1e-6), specular_color=color)
+        self.attrs["_material"] = (key, m)
         return m
 
     def _to_ours(self, ctm):
-        """Object (CTM) to our world: RenderMan's camera space, z negated."""
-        return FLIP @ self.world["camera"] @ ctm
+        """Object (CTM) to our world: RenderMan's camera space, z negated (the last one kept: a
+        transform request makes a new CTM array, so the same array is the same transform)."""
+        if self._ours is None or self._ours[0] is not ctm:
+            self._ours = (ctm, FLIP @ self.world["camera"] @ ctm)
+        return self._ours[1]
 
     def _emit(self, obj, ctm):
         sides, orientation = obj.pop("_sides"), obj.pop("_orientation")
-        obj["transform"] = {"matrix": self._to_ours(ctm).tolist()}
+        obj["transform"] = {"matrix": self._to_ours(ctm)}
         if sides == 1:
             obj["sides"], obj["orientation"] = 1, _our_orientation(orientation, self.world["camera"] @ ctm)
-        self.world["objects"].append(obj)
+        objects = self.world["objects"]
+        last = objects[-1] if objects else None
+        if (last is not None and "patches" in obj and "patches" in last and "st" not in obj and "st" not in last
+                and last["transform"]["matrix"] is obj["transform"]["matrix"] and last["material"] is obj["material"]
+                and last.get("basis") is obj.get("basis") and last["type"] == obj["type"]
+                and last.get("sides") == obj.get("sides") and last.get("orientation") == obj.get("orientation")):
+            last["_parts"].append(obj["patches"])   # one object: the same attributes and transform
+            return
+        if "patches" in obj:
+            obj["_parts"] = [obj["patches"]]
+        objects.append(obj)
 
     def _geometry(self, obj, where):
         self._need_world(where, "geometry")
@@ -578,13 +624,18 @@ class _Reader:
         if "Pw" in p:
             raise RibError(f"{where}: Pw (rational patches) is not supported yet")
         if "P" in p:
-            pts = np.array(_nums(p["P"], where + ": P", 3 * count), dtype=np.float64).reshape(count, 3)
+            pts = np.asarray(_nums(p["P"], where + ": P", 3 * count), dtype=np.float64).reshape(count, 3)
             return pts
         raise RibError(f"{where}: expected \"P\" (or \"Pz\") with {count} points")
 
     def _basis_json(self):
-        (mu, su), (mv, sv) = self.attrs["basis"]
-        return [{"matrix": mu.tolist(), "step": su}, {"matrix": mv.tolist(), "step": sv}]
+        """The current basis as the JSON `basis` (one list while it stays, cached with the attributes)."""
+        cached = self.attrs.get("_basis")
+        if cached is None or cached[0] is not self.attrs["basis"]:
+            (mu, su), (mv, sv) = self.attrs["basis"]
+            cached = self.attrs["_basis"] = (self.attrs["basis"],
+                                              [{"matrix": mu.tolist(), "step": su}, {"matrix": mv.tolist(), "step": sv}])
+        return cached[1]
 
     def _st(self, p, where, count):
         if "st" not in p:
@@ -604,7 +655,7 @@ class _Reader:
         else:
             pts = self._points(p, where, n * n)
         G = pts.reshape(n, n, 3).transpose(1, 0, 2)    # u fastest in RIB: P[j * n + i] -> G[i][j]
-        obj = {"patches": [G.tolist()], "type": a[0]}
+        obj = {"patches": G[None], "type": a[0]}
         if n == 4:
             obj["basis"] = self._basis_json()
         st = self._st(p, where, 4)
@@ -622,7 +673,7 @@ class _Reader:
         p = _params(a[5:], where)
         pts = self._points(p, where, nu * nv)
         mesh = pts.reshape(nv, nu, 3).transpose(1, 0, 2)  # mesh[i][j], i along u
-        obj = {"mesh": mesh.tolist(), "type": a[0], "periodic": [a[2] == "periodic", a[4] == "periodic"]}
+        obj = {"mesh": mesh, "type": a[0], "periodic": [a[2] == "periodic", a[4] == "periodic"]}
         if a[0] == "bicubic":
             obj["basis"] = self._basis_json()
         if "st" in p:   # varying: one (s, t) at each corner of the patch grid, u fastest
@@ -661,6 +712,9 @@ class _Reader:
         materials, objects = {}, []
         constants = []
         for obj in w["objects"]:
+            parts = obj.pop("_parts", None)
+            if parts is not None:
+                obj["patches"] = np.concatenate(parts) if len(parts) > 1 else parts[0]
             m = dict(obj["material"])
             constant = m.pop("constant", False)
             key = repr(sorted(m.items()))
@@ -684,6 +738,8 @@ class _Reader:
             image["samples"] = o["samples"]
         if o["filter"]:
             image["filter"], image["filter_width"] = o["filter"]
+        if o["exposure"]:
+            image["exposure"] = o["exposure"]
         camera = {"eye": [0.0, 0.0, 0.0], "look_at": [0.0, 0.0, -1.0], "up": [0.0, 1.0, 0.0], "fov_y": fov}
         if o["near"] is not None:
             camera["near"] = o["near"]

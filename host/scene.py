@@ -154,6 +154,7 @@ class Scene:
     filter: str = "box"  # image.filter (filters.FILTERS)
     filter_width: float | None = None  # image.filter_width in pixels (None: the filter's default)
     patch_st: np.ndarray | None = None  # (P, 4, 2) float64 (s, t) at corners (u, v) = 00, 10, 01, 11; None: (u, v)
+    exposure: tuple = (1.0, 1.0)  # image.exposure (gain, gamma): colour out = (gain colour)^(1 / gamma)
     patch_cull: np.ndarray | None = None  # (P,) int8 (objects' sides 1): +1 keeps the side the normal
     #                                      dP/du x dP/dv faces, -1 the other, 0 both; None: every patch 0
 
@@ -162,7 +163,7 @@ LIGHT_KINDS = ("ambient", "distant", "point", "spot")
 DEFAULT_MATERIAL = Material(name="default")
 
 _TOP_KEYS = ("image", "camera", "lights", "materials", "objects")
-_IMAGE_KEYS = ("width", "height", "background", "samples", "sampler", "filter", "filter_width")
+_IMAGE_KEYS = ("width", "height", "background", "samples", "sampler", "filter", "filter_width", "exposure")
 _CAMERA_KEYS = ("eye", "look_at", "up", "fov_y", "near")
 _LIGHT_KEYS = {
     "ambient": ("type", "color", "intensity"),
@@ -409,10 +410,13 @@ def _rotation(angle: float, axis: np.ndarray) -> np.ndarray:
 
 
 def _affine_matrix(value: Any, where: str) -> np.ndarray:
-    rows = _list(value, where, "4 rows of 4 numbers")
-    if len(rows) != 4:
-        raise _Invalid(where, f"expected 4 rows of 4 numbers, got {len(rows)} rows")
-    m = np.array([_numbers(row, _index(where, i), 4) for i, row in enumerate(rows)])
+    if isinstance(value, np.ndarray) and value.shape == (4, 4) and np.isfinite(value).all():
+        m = np.array(value, dtype=np.float64, order="C")
+    else:
+        rows = _list(value, where, "4 rows of 4 numbers")
+        if len(rows) != 4:
+            raise _Invalid(where, f"expected 4 rows of 4 numbers, got {len(rows)} rows")
+        m = np.array([_numbers(row, _index(where, i), 4) for i, row in enumerate(rows)])
     if not np.array_equal(m[3], [0.0, 0.0, 0.0, 1.0]):
         raise _Invalid(
             where, "only affine transforms are supported (the last row must be [0, 0, 0, 1])"
@@ -441,7 +445,15 @@ def _apply_transform(matrix: np.ndarray, patches: np.ndarray) -> np.ndarray:
 
 
 def _inline_patches(value: Any, where: str, order: int = 4) -> np.ndarray:
-    """Inline patches, each `order` rows of `order` control points (4: bicubic, 2: bilinear)."""
+    """Inline patches, each `order` rows of `order` control points (4: bicubic, 2: bilinear); a
+    float array of that shape (n, order, order, 3) is taken as it is (the RIB reader's)."""
+    if isinstance(value, np.ndarray) and value.ndim == 4 and value.shape[1:] == (order, order, 3):
+        out = np.array(value, dtype=np.float64, order="C")   # C order: the same rounding as a list's array
+        bad = ~np.isfinite(out).all(axis=-1)
+        if bad.any():
+            k, i, j = (int(x) for x in np.argwhere(bad)[0])
+            raise _Invalid(_index(where, k), f"control point [{i}][{j}] is not finite")
+        return out
     items = _list(value, where, "a list of patches")
     out = np.empty((len(items), order, order, 3), dtype=np.float64)
     what = f"{order} rows of {order} control points"
@@ -465,7 +477,13 @@ def _inline_patches(value: Any, where: str, order: int = 4) -> np.ndarray:
 
 
 def _mesh_points(value: Any, where: str) -> np.ndarray:
-    """A mesh's control points, mesh[i][j] = [x, y, z] with i along u: (nu, nv, 3) float64."""
+    """A mesh's control points, mesh[i][j] = [x, y, z] with i along u: (nu, nv, 3) float64 (a float
+    array of that shape as it is)."""
+    if isinstance(value, np.ndarray) and value.ndim == 3 and value.shape[2] == 3 and value.size:
+        if not np.isfinite(value).all():
+            i, j = (int(x) for x in np.argwhere(~np.isfinite(value).all(-1))[0])
+            raise _Invalid(_index(_index(where, i), j), "control point is not finite")
+        return np.array(value, dtype=np.float64, order="C")
     rows = _list(value, where, "a list of rows of control points (mesh[i][j], i along u)")
     if not rows:
         raise _Invalid(where, "expected at least one row of control points")
@@ -517,7 +535,7 @@ class _SceneReader:
         if not isinstance(data, dict):
             raise _Invalid("", f"expected a JSON object at the top level, got {_describe(data)}")
         root = self.check_keys(data, "", _TOP_KEYS, required=("camera",))
-        width, height, background, samples, sampler, filt, filter_width = self.image(root.get("image", {}))
+        width, height, background, samples, sampler, filt, filter_width, exposure = self.image(root.get("image", {}))
         camera = self.camera(root["camera"])
         materials = self.materials(root.get("materials", {}))
         lights = self.lights(root["lights"], camera) if "lights" in root else _default_lights(camera)
@@ -545,6 +563,7 @@ class _SceneReader:
             filter_width=filter_width,
             patch_st=patch_st,
             patch_cull=patch_cull,
+            exposure=exposure,
         )
 
     def image(self, value: Any) -> tuple:
@@ -560,7 +579,10 @@ class _SceneReader:
         filter_width = None
         if "filter_width" in f:
             filter_width = _number(f["filter_width"], "image.filter_width", lo=0.0, hi=MAX_FILTER_WIDTH, lo_open=True)
-        return width, height, background, samples, sampler, filt, filter_width
+        exposure = (1.0, 1.0)
+        if "exposure" in f:
+            exposure = _numbers(f["exposure"], "image.exposure", 2, what="2 numbers [gain, gamma]", lo=0.0, lo_open=True)
+        return width, height, background, samples, sampler, filt, filter_width, exposure
 
     def camera(self, value: Any) -> Camera:
         f = self.fields(value, "camera", _CAMERA_KEYS, required=("eye", "look_at"))

@@ -210,3 +210,13 @@ def test_cpu_report_names_the_target_and_every_variant_keeps_the_frame(tmp_path)
     assert f"TARGET_ARCH: `{rep['cpu']['target_arch']}`" in p.stdout
     assert all("median_ms" in row for row in rep["threads"].values()) and len(rep["threads"]) == dev.max_compute_units
     assert len(rep["toggles"]) >= 10 and all(v["identical"] for v in rep["toggles"].values()), rep["toggles"]
+
+
+def test_bench_rib_parse_reads_what_it_wrote():
+    """--rib-parse: a RIB of copies of the scene's patches, read back whole (the count, the render)."""
+    p = run("patchcl", "bench", "--sizes", "32", "--runs", "1", "--warmup", "0", "--no-latency", "--json",
+            "--rib-parse", "64", "-q")
+    assert p.returncode == 0, p.stderr
+    r = json.loads(p.stdout)["rib_parse"]
+    assert r["patches"] == 64 and r["size"] == "32x32"
+    assert r["parse_ms_min"] > 0 and r["render_ms_min"] > 0 and r["ratio"] == r["parse_ms_min"] / r["render_ms_min"]

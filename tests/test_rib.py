@@ -290,3 +290,49 @@ def test_patchmesh_st_is_varying_per_patch_corner(tmp_path):
     (frame,) = read_rib(tmp_path / "m.rib")
     np.testing.assert_allclose(frame.scene.patch_st, [[[0, 0], [0.5, 0.1], [0, 1], [0.5, 0.9]],
                                                       [[0.5, 0.1], [1, 0.2], [0.5, 0.9], [1, 0.8]]])
+
+
+@pytest.mark.parametrize("basis, step, wrap", [("bezier", 3, "nonperiodic"), ("b-spline", 1, "periodic"),
+                                               ("catmull-rom", 1, "periodic"), ("hermite", 2, "nonperiodic"),
+                                               ("power", 4, "nonperiodic")])
+def test_each_basis_in_a_rib_mesh_gives_the_json_mesh_bit_for_bit(tmp_path, basis, step, wrap):
+    """Basis and PatchMesh in RIB against the JSON mesh with the same basis, periodic or not: the
+    same patches and the same frame."""
+    nu = 8 if wrap == "periodic" else 4 + 2 * step
+    rng = np.random.default_rng(7)
+    a = 2 * np.pi * np.arange(nu) / nu
+    mesh = np.stack([np.stack([np.cos(a) * (1 + 0.3 * j), np.sin(a) * (1 + 0.3 * j), 0.5 * j + 0 * a], -1)
+                     for j in range(4)], 1) + rng.normal(scale=0.02, size=(nu, 4, 3))   # mesh[i][j]
+    if basis in ("hermite", "power"):
+        mesh = rng.normal(scale=0.3, size=(nu, 4, 3)) + mesh
+    pts = " ".join(f"{float(x)!r} {float(y)!r} {float(z)!r}" for j in range(4) for (x, y, z) in mesh[:, j])
+    vb = {"bezier": ("bezier", 3), "b-spline": ("b-spline", 1), "catmull-rom": ("bezier", 3), "hermite": ("bezier", 3),
+          "power": ("power", 4)}[basis]
+    (tmp_path / "m.rib").write_text(
+        f'Format 40 40 1\nProjection "perspective" "fov" 50\nTranslate 0 -0.8 6\nWorldBegin\n'
+        f'Basis "{basis}" {step} "{vb[0]}" {vb[1]}\nPatchMesh "bicubic" {nu} "{wrap}" 4 "nonperiodic" "P" [{pts}]\n'
+        f'WorldEnd\n')
+    (frame,) = read_rib(tmp_path / "m.rib")
+    doc = {"image": {"width": 40, "height": 40},
+           "camera": {"eye": [0, 0, 0], "look_at": [0, 0, -1], "up": [0, 1, 0], "fov_y": 50},
+           "lights": [], "materials": {"m": {"color": [1, 1, 1], "ka": 1.0, "kd": 1.0, "ks": 0.0}},
+           "objects": [{"mesh": mesh.tolist(), "basis": [basis, vb[0]], "periodic": [wrap == "periodic", False],
+                        "material": "m", "transform": {"matrix": (FLIP @ _tr(0, -0.8, 6)).tolist()}}]}
+    want = patchcl.scene_from_dict(doc)
+    np.testing.assert_array_equal(frame.scene.patches, want.patches)
+    a_, b_ = (patchcl.render(s, patchcl.RenderOptions(aovs=("uv",))) for s in (frame.scene, want))
+    assert a_.alpha.sum() > 50
+    np.testing.assert_array_equal(a_.z, b_.z)
+    np.testing.assert_array_equal(a_.uv, b_.uv)
+
+
+def test_exposure_maps_the_colour(tmp_path):
+    """RIB Exposure (image.exposure): colour (gain c)^(1/gamma), alpha and depth untouched."""
+    base = 'Format 24 24 1\n{}WorldBegin\nLightSource "ambientlight" 1 "intensity" 0.3\nTranslate 0 0 4\n' \
+           'Patch "bilinear" "P" [-1 -1 0 1 -1 0 -1 1 0 1 1 0]\nWorldEnd\n'
+    (tmp_path / "a.rib").write_text(base.format(""))
+    (tmp_path / "b.rib").write_text(base.format("Exposure 2 2.2\n"))
+    a, b = (patchcl.render(read_rib(tmp_path / n)[0].scene, patchcl.RenderOptions()) for n in ("a.rib", "b.rib"))
+    assert a.alpha.sum() > 20
+    np.testing.assert_allclose(b.color, (2 * a.color) ** (1 / 2.2), rtol=1e-6)
+    np.testing.assert_array_equal(b.alpha, a.alpha)
