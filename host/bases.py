@@ -79,10 +79,10 @@ def patch_count(n, step, periodic, bilinear=False):
 
 def mesh_patches(points, basis_u="bezier", basis_v="bezier", periodic=(False, False), patch_type="bicubic"):
     """A mesh's Bezier patches (P, 4, 4, 3) and their (s, t) corners (P, 4, 2), (u, v) = 00, 10,
-    01, 11, spanning the mesh. points: (nu, nv, 3); basis_u, basis_v: (M, step) pairs (basis_matrix)
-    or names."""
+    01, 11, spanning the mesh. points: (nu, nv, 3), or (nu, nv, 4) homogeneous (the patches then
+    homogeneous too); basis_u, basis_v: (M, step) pairs (basis_matrix) or names."""
     pts = np.asarray(points, dtype=np.float64)
-    if pts.ndim != 3 or pts.shape[2] != 3:
+    if pts.ndim != 3 or pts.shape[2] not in (3, 4):   # 4: homogeneous (w x, w y, w z, w), rational
         raise BasisError(f"a mesh is nu x nv points of 3 numbers, got shape {list(pts.shape)}")
     nu, nv = pts.shape[:2]
     bilinear = patch_type == "bilinear"
@@ -102,7 +102,7 @@ def mesh_patches(points, basis_u="bezier", basis_v="bezier", periodic=(False, Fa
     a, b = a.ravel(), b.ravel()
     iu = (a[:, None] * su + np.arange(order)) % nu   # (P, order): within range where nonperiodic
     iv = (b[:, None] * sv + np.arange(order)) % nv
-    G = pts[iu[:, :, None], iv[:, None, :]]          # (P, order, order, 3)
+    G = pts[iu[:, :, None], iv[:, None, :]]          # (P, order, order, 3 or 4)
     patches = bilinear_to_bezier(G) if bilinear else to_bezier(G, Mu, Mv)
     s0, s1, t0, t1 = a / nup, (a + 1) / nup, b / nvp, (b + 1) / nvp
     st = np.stack([np.stack([s0, t0], -1), np.stack([s1, t0], -1), np.stack([s0, t1], -1), np.stack([s1, t1], -1)], 1)

@@ -35,13 +35,14 @@ PROGRAM_FILES = {
 FILE_DEFINES = {
     "layout": (),
     "bound_split": ("MAX_LEVEL", "MAX_EYE_SPLITS", "STALL_LEVEL", "LEAF_SIZE", "LEAF_CATMULL", "REFINE", "FOLD_FLAT",
-                    "PINCH", "SUBDIVISION", "SORT_TILE", "JITTER", "AA_AREA", "TARGET_ARCH"),
+                    "PINCH", "SUBDIVISION", "SORT_TILE", "JITTER", "AA_AREA", "TARGET_ARCH", "RATIONAL", "WEIGHT_MIN",
+                    "WEIGHT_MAX"),
     "leaf_sort": ("AA_AREA", "TARGET_ARCH"),
     "write_leaves": ("LEAF_SAMPLES", "REFINE", "REFINE_TOL", "REFINE_ITERATIONS", "EDGE_TOL", "FOLD_STARTS_S",
                      "FOLD_STARTS_T", "SUBDIVISION", "OWNED_TILES", "SORT_TILE", "ZBUF_ATOMIC64", "ZBUF_RELAXED_LOAD",
                      "TARGET_ARCH", "N_DISTANT", "N_POINT", "HAS_SPECULAR", "SPECULAR_POWER", "SPECULAR_CUTOFF",
                      "TWO_SIDED", "AOV_NORMAL", "AOV_UV", "HIT_FOOTPRINT", "PREFETCH", "JITTER", "AA_AREA", "TEXTURE",
-                     "TEXTURE_AREA", "TEXTURE_MIP", "CULL", "N_SPOT", "SHADOWS"),
+                     "TEXTURE_AREA", "TEXTURE_MIP", "CULL", "N_SPOT", "SHADOWS", "RATIONAL", "WEIGHT_MIN", "WEIGHT_MAX"),
     "commit": ("LEAF_SAMPLES", "ZBUF_ATOMIC64", "TARGET_ARCH"),
     "frame": ("SORT_TILE", "AOV_NORMAL", "AOV_UV", "NONTEMPORAL_STORES", "JITTER", "AA_AREA", "TEXTURE", "TEXTURE_AREA",
               "TEXTURE_MIP", "TARGET_ARCH"),
@@ -314,6 +315,8 @@ def kernel_defines(scene, options, atomic64, cpu=False, relaxed=False, arch=None
     filters_used = {m.texture_filter or options.texture_filter or "area" for m in textured}
     by_area, by_mip = "area" in filters_used, bool(filters_used & {"trilinear", "ewa"})
     area = options.aa == "area"
+    weights = scene.patch_weights
+    rational = every or weights is not None
     cells = bool(jitter) or area   # a leaf's box: the cells its bound touches (bound_split.cl: samples_in)
     return {
         "MAX_LEVEL": options.max_level,
@@ -355,6 +358,9 @@ def kernel_defines(scene, options, atomic64, cpu=False, relaxed=False, arch=None
         "TEXTURE_AREA": by_area,    # and its summed-area tables, where one filters by area
         "TEXTURE_MIP": by_mip,      # and its pyramids, where one filters trilinearly
         "CULL": every or scene.patch_cull is not None,   # an object shows one side (sides 1)
+        "RATIONAL": rational,   # rational patches (Scene.patch_weights): depth W / H, piece_w
+        "WEIGHT_MIN": float(np.float32(weights.min() * (1 - 1e-6))) if weights is not None and len(weights) else 1.0,
+        "WEIGHT_MAX": float(np.float32(weights.max() * (1 + 1e-6))) if weights is not None and len(weights) else 1.0,
     }
 
 

@@ -103,6 +103,9 @@ def features(scene, options, defines, zreason, arch_why=""):
           "specialise off, or the specular materials' exponents differ or are not integers in [1, 256]")
          + " (SPECULAR_POWER, SPECULAR_CUTOFF)"),
         ("two-sided", onoff(d.get("TWO_SIDED")), "--two-sided / --no-two-sided (TWO_SIDED)"),
+        ("rational", onoff(d.get("RATIONAL")), ("specialise off" if not options.specialise else
+                                                 "an object with weights (RIB Pw)" if d.get("RATIONAL") else
+                                                 "every patch polynomial") + " (RATIONAL, WEIGHT_MIN, WEIGHT_MAX)"),
         ("one-sided", onoff(d.get("CULL")), ("specialise off" if not options.specialise else
                                              "an object with \"sides\": 1 (RIB Sides 1)" if d.get("CULL") else
                                              "every object shows both sides") + " (CULL)"),

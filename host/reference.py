@@ -360,6 +360,20 @@ def surface_normal(ctrl, u, v):
     return n / np.linalg.norm(n, axis=-1, keepdims=True), j["p"]
 
 
+def rational_normal(ctrl, w, u, v):
+    """(unit normal, point) of rational patches: points ctrl (N, 4, 4, 3) with weights w (N, 4, 4),
+    P = Q / H, Q = sum B B w C, H = sum B B w, tangents Q_u H - Q H_u and Q_v H - Q H_v
+    (write_leaves.cl: rational_normal8); the polynomial collapsed-edge limit where they vanish."""
+    jq = evaluate_jet(ctrl * w[..., None], u, v)
+    jh = evaluate_jet(np.repeat(w[..., None], 3, -1), u, v)
+    h, hu, hv = jh["p"][:, :1], jh["pu"][:, :1], jh["pv"][:, :1]
+    n = np.cross(jq["pu"] * h - jq["p"] * hu, jq["pv"] * h - jq["p"] * hv)
+    bad = ~((n * n).sum(-1) > 0)
+    if bad.any():
+        n[bad] = surface_normal(ctrl[bad], u[bad], v[bad])[0]
+    return n / np.linalg.norm(n, axis=-1, keepdims=True), jq["p"] / h
+
+
 def texture_factor(scene, patch, u, v):
     """(N, 3) float64: each hit's texture factor (kernels/texture.h), the truth's form: the image
     bilinear between its texels' centres at the hit's exact (s, t) (the patch's `st` corners, else
@@ -408,7 +422,10 @@ def shade(scene, patch, u, v, two_sided=True, occlusion=None):
     for the shadowed spot lights (None: unshadowed)."""
     eye = np.asarray(scene.camera.eye, dtype=np.float64)
     ctrl = scene.patches[patch] - eye
-    n, p = surface_normal(ctrl, u, v)
+    if scene.patch_weights is None:
+        n, p = surface_normal(ctrl, u, v)
+    else:
+        n, p = rational_normal(ctrl, scene.patch_weights[patch], u, v)
     V = -p / np.linalg.norm(p, axis=-1, keepdims=True)
     ns = np.where(((n * V).sum(-1) < 0)[:, None] & two_sided, -n, n)
     mats = [scene.materials[m] for m in scene.patch_material[patch]]

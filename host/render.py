@@ -29,7 +29,7 @@ from . import filters, memory
 from .bound_split import worklist_bytes
 from .camera import make_view
 from .options import AOV_NAMES, RenderOptions
-from .patches import PIECE_RATIO, RangeError, make_pieces, surfaces, to_clip, to_world
+from .patches import PIECE_RATIO, RangeError, clip_xyw, make_pieces, surfaces, to_clip, to_world
 from .frame import (Frame, FrameClear, PlanePool, Resolve, area_buffers, area_finish, band_margins, bands,
                     host_unified, output_planes, read_outputs)
 from .layout import check_layout
@@ -362,8 +362,23 @@ class Renderer:
         # early, had kept it from enqueueing the rest until the clear was done.
         hold = cl.UserEvent(ctx)
 
+        piece_w = None
+        if scene.patch_weights is not None:   # rational: the weighted points, W = depth * H (docs/architecture.md)
+            if not options.refine or options.aa == "area":
+                raise RenderError(f"{_at(scene, 'objects')}: rational patches (weights) need refinement and "
+                                  f"--aa samples (the depth of a leaf's centre, and area averaging's order, "
+                                  f"are not rational)")
+            whole = (pieces.rect[:, 2:] == 1.0).all(1)
+            rational = (scene.patch_weights[pieces.patch] != 1.0).any((1, 2))
+            if (rational & ~whole).any():
+                raise RenderError(f"{fov_key}: {scene.camera.fov_y:g} degrees magnifies a rational patch beyond "
+                                  f"float32 (the host would split it, which it does for polynomial patches only)")
+            piece_w = scene.patch_weights[pieces.patch].reshape(-1, 16)
         try:
-            clip_np = to_clip(pieces.ctrl, view, xyw=pieces.xyw)
+            xyw = pieces.xyw
+            if piece_w is not None:
+                xyw = (clip_xyw(pieces.ctrl, view) if xyw is None else xyw) * piece_w[..., None]
+            clip_np = to_clip(pieces.ctrl, view, xyw=xyw)
         except RangeError as e:
             patch = int(pieces.patch[e.index])
             k = next((i for i, o in enumerate(scene.objects) if o.first_patch <= patch < o.first_patch + o.count), None)
@@ -375,6 +390,9 @@ class Renderer:
             if not self.hold_queue:
                 devmod.release(hold)
             world_np = to_world(pieces.ctrl, view)
+            if piece_w is not None:
+                for c in ("x", "y", "z"):
+                    world_np[c] *= piece_w
             mf = cl.mem_flags
             events = []
             clip_g = cl.Buffer(ctx, mf.READ_ONLY, max(1, clip_np.nbytes))
@@ -392,6 +410,10 @@ class Renderer:
             shading = shading_args(ctx, scene, pieces, view, defines, options, maps)
             area = area_buffers(self, surfaces(scene.patches)[pieces.patch], sw * band_rows) if defines["AA_AREA"] else {}
             cull = {}
+            if defines["RATIONAL"]:   # each piece's weights (1 where polynomial)
+                w = np.ones((len(pieces.patch), 16)) if piece_w is None else piece_w
+                cull["piece_w"] = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR,
+                                            hostbuf=np.ascontiguousarray(w if len(w) else np.ones((1, 16)), dtype=np.float32))
             if defines["CULL"]:   # each piece's side (Scene.patch_cull), 0 where every patch shows both
                 signs = np.zeros(len(pieces.patch), np.int8) if scene.patch_cull is None else scene.patch_cull[pieces.patch]
                 cull["piece_cull"] = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=np.ascontiguousarray(

@@ -601,6 +601,7 @@ class _Reader:
         objects = self.world["objects"]
         last = objects[-1] if objects else None
         if (last is not None and "patches" in obj and "patches" in last and "st" not in obj and "st" not in last
+                and "weights" not in obj and "weights" not in last
                 and last["transform"]["matrix"] is obj["transform"]["matrix"] and last["material"] is obj["material"]
                 and last.get("basis") is obj.get("basis") and last["type"] == obj["type"]
                 and last.get("sides") == obj.get("sides") and last.get("orientation") == obj.get("orientation")):
@@ -621,12 +622,16 @@ class _Reader:
             self._emit(obj, self.ctm)
 
     def _points(self, p, where, count):
+        """(points (count, 3), weights (count,) or None): "P", or "Pw" (homogeneous x y z w: the
+        point (x, y, z) / w, rational)."""
         if "Pw" in p:
-            raise RibError(f"{where}: Pw (rational patches) is not supported yet")
+            pw = np.asarray(_nums(p["Pw"], where + ": Pw", 4 * count), dtype=np.float64).reshape(count, 4)
+            if not (pw[:, 3] > 0).all():
+                raise RibError(f"{where}: Pw: every weight (the fourth coordinate) must be > 0")
+            return pw[:, :3] / pw[:, 3:], pw[:, 3]
         if "P" in p:
-            pts = np.asarray(_nums(p["P"], where + ": P", 3 * count), dtype=np.float64).reshape(count, 3)
-            return pts
-        raise RibError(f"{where}: expected \"P\" (or \"Pz\") with {count} points")
+            return np.asarray(_nums(p["P"], where + ": P", 3 * count), dtype=np.float64).reshape(count, 3), None
+        raise RibError(f"{where}: expected \"P\", \"Pw\" or \"Pz\" with {count} points")
 
     def _basis_json(self):
         """The current basis as the JSON `basis` (one list while it stays, cached with the attributes)."""
@@ -651,11 +656,13 @@ class _Reader:
         if "Pz" in p and "P" not in p:
             z = _nums(p["Pz"], where + ": Pz", n * n)
             g = np.linspace(0.0, 1.0, n)
-            pts = np.array([[g[k % n], g[k // n], z[k]] for k in range(n * n)])
+            pts, w = np.array([[g[k % n], g[k // n], z[k]] for k in range(n * n)]), None
         else:
-            pts = self._points(p, where, n * n)
+            pts, w = self._points(p, where, n * n)
         G = pts.reshape(n, n, 3).transpose(1, 0, 2)    # u fastest in RIB: P[j * n + i] -> G[i][j]
         obj = {"patches": G[None], "type": a[0]}
+        if w is not None:
+            obj["weights"] = w.reshape(n, n).T[None]
         if n == 4:
             obj["basis"] = self._basis_json()
         st = self._st(p, where, 4)
@@ -671,9 +678,11 @@ class _Reader:
         if nu < 1 or nv < 1:
             raise RibError(f"{where}: PatchMesh: nu and nv must be positive")
         p = _params(a[5:], where)
-        pts = self._points(p, where, nu * nv)
+        pts, w = self._points(p, where, nu * nv)
         mesh = pts.reshape(nv, nu, 3).transpose(1, 0, 2)  # mesh[i][j], i along u
         obj = {"mesh": mesh, "type": a[0], "periodic": [a[2] == "periodic", a[4] == "periodic"]}
+        if w is not None:
+            obj["weights"] = w.reshape(nv, nu).T
         if a[0] == "bicubic":
             obj["basis"] = self._basis_json()
         if "st" in p:   # varying: one (s, t) at each corner of the patch grid, u fastest

@@ -155,6 +155,8 @@ class Scene:
     filter_width: float | None = None  # image.filter_width in pixels (None: the filter's default)
     patch_st: np.ndarray | None = None  # (P, 4, 2) float64 (s, t) at corners (u, v) = 00, 10, 01, 11; None: (u, v)
     exposure: tuple = (1.0, 1.0)  # image.exposure (gain, gamma): colour out = (gain colour)^(1 / gamma)
+    patch_weights: np.ndarray | None = None  # (P, 4, 4) float64 > 0: rational patches' Bezier weights
+    #                                         (P(u, v) = sum B B w C / sum B B w); None: every patch polynomial
     patch_cull: np.ndarray | None = None  # (P,) int8 (objects' sides 1): +1 keeps the side the normal
     #                                      dP/du x dP/dv faces, -1 the other, 0 both; None: every patch 0
 
@@ -177,8 +179,8 @@ _SHADOW_KEYS = ("resolution", "bias", "blur", "samples", "map", "map_from_scene"
 MAX_SHADOW_RESOLUTION = 8192
 _MATERIAL_KEYS = ("color", "ka", "kd", "ks", "specular_color", "exponent", "texture", "texture_wrap",
                   "texture_filter")
-_OBJECT_KEYS = ("name", "bpt", "patches", "mesh", "basis", "type", "periodic", "material", "transform", "st", "sides",
-                "orientation")
+_OBJECT_KEYS = ("name", "bpt", "patches", "mesh", "basis", "type", "periodic", "weights", "material", "transform", "st",
+                "sides", "orientation")
 ORIENTATIONS = ("normal", "reverse")
 _TRANSFORM_KEYS = ("matrix", "scale", "rotate", "translate")
 
@@ -476,6 +478,20 @@ def _inline_patches(value: Any, where: str, order: int = 4) -> np.ndarray:
     return out
 
 
+def _weights(value: Any, where: str, shape: tuple) -> np.ndarray:
+    """An object's `weights`: one number > 0 per control point, shaped as its patches' or mesh's."""
+    try:
+        w = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        w = None
+    if w is None or w.shape != tuple(shape):
+        raise _Invalid(where, f"expected one weight per control point, shape {list(shape)}, got "
+                              f"{list(np.shape(value)) if w is not None else _describe(value)}")
+    if not (np.isfinite(w).all() and (w > 0).all()):
+        raise _Invalid(where, "every weight must be a finite number > 0")
+    return w
+
+
 def _mesh_points(value: Any, where: str) -> np.ndarray:
     """A mesh's control points, mesh[i][j] = [x, y, z] with i along u: (nu, nv, 3) float64 (a float
     array of that shape as it is)."""
@@ -541,7 +557,8 @@ class _SceneReader:
         lights = self.lights(root["lights"], camera) if "lights" in root else _default_lights(camera)
         if "objects" not in root:
             raise _Invalid("objects", "required key is missing (use [] for an empty scene)")
-        patches, patch_material, objects, uses_builtin, patch_st, patch_cull = self.objects(root["objects"], materials)
+        patches, patch_material, objects, uses_builtin, patch_st, patch_cull, patch_weights = self.objects(
+            root["objects"], materials)
         material_list = list(materials.values())
         if uses_builtin:
             material_list.append(DEFAULT_MATERIAL)
@@ -563,6 +580,7 @@ class _SceneReader:
             filter_width=filter_width,
             patch_st=patch_st,
             patch_cull=patch_cull,
+            patch_weights=patch_weights,
             exposure=exposure,
         )
 
@@ -726,11 +744,13 @@ class _SceneReader:
         first = 0
         st_chunks: list[np.ndarray] = []
         culls: list[int] = []
+        weight_chunks: list[np.ndarray | None] = []
         for i, item in enumerate(items):
             where = _index("objects", i)
-            name, material_name, patches, st, cull = self.object(item, where, materials)
+            name, material_name, patches, st, cull, weights = self.object(item, where, materials)
             st_chunks.append(st)
             culls.append(cull)
+            weight_chunks.append(weights)
             material = index_of.get(material_name, builtin_index)
             uses_builtin = uses_builtin or material == builtin_index
             chunks.append(patches)
@@ -746,10 +766,14 @@ class _SceneReader:
         if any(st is not None for st in st_chunks):
             patch_st = np.concatenate([np.broadcast_to(DEFAULT_ST if st is None else st, (info.count, 4, 2))
                                        for st, info in zip(st_chunks, infos)]) if infos else None
+        patch_weights = None
+        if any(w is not None for w in weight_chunks):
+            patch_weights = np.concatenate([np.ones((info.count, 4, 4)) if w is None else w
+                                            for w, info in zip(weight_chunks, infos)])
         patch_cull = None
         if any(culls):
             patch_cull = np.repeat(np.array(culls, dtype=np.int8), [info.count for info in infos]).astype(np.int8)
-        return all_patches, patch_material, tuple(infos), uses_builtin, patch_st, patch_cull
+        return all_patches, patch_material, tuple(infos), uses_builtin, patch_st, patch_cull, patch_weights
 
     def object(
         self, value: Any, where: str, materials: dict[str, Material]
@@ -769,7 +793,8 @@ class _SceneReader:
         if not given:
             raise _Invalid(where, 'needs one of "bpt" (a .bpt file), "patches" (inline control points) or "mesh" '
                                   '(a control mesh)')
-        for key, needs in (("basis", ("patches", "mesh")), ("type", ("patches", "mesh")), ("periodic", ("mesh",))):
+        for key, needs in (("basis", ("patches", "mesh")), ("type", ("patches", "mesh")), ("periodic", ("mesh",)),
+                           ("weights", ("patches", "mesh"))):
             if key in f and given[0] not in needs:
                 raise _Invalid(_key(where, key), f'applies to {" and ".join(map(repr, needs))}, not to '
                                                  f'{given[0]!r}' + (" (a .bpt file is Bezier)" if given[0] == "bpt" else ""))
@@ -778,18 +803,31 @@ class _SceneReader:
         mesh_st = None
         if given[0] == "bpt":
             patches = self.bpt_patches(f["bpt"], _key(where, "bpt"))
-        elif given[0] == "patches":
+        weights = None
+        if given[0] == "patches":
             order = 2 if patch_type == "bilinear" else 4
             patches = _inline_patches(f["patches"], _key(where, "patches"), order)
+            if "weights" in f:
+                w = _weights(f["weights"], _key(where, "weights"), patches.shape[:3])
+                patches = np.concatenate([patches * w[..., None], w[..., None]], -1)   # homogeneous
             patches = bilinear_to_bezier(patches) if order == 2 else to_bezier(patches, bases[0][0], bases[1][0])
-        else:
+        elif given[0] == "mesh":
             mesh_where = _key(where, "mesh")
             points = _mesh_points(f["mesh"], mesh_where)
+            if "weights" in f:
+                w = _weights(f["weights"], _key(where, "weights"), points.shape[:2])
+                points = np.concatenate([points * w[..., None], w[..., None]], -1)
             periodic = self.periodic(f.get("periodic", False), _key(where, "periodic"))
             try:
                 patches, mesh_st = mesh_patches(points, bases[0], bases[1], periodic, patch_type)
             except BasisError as e:
                 raise _Invalid(mesh_where, f"{points.shape[0]} x {points.shape[1]} points: {e}") from None
+        if patches.shape[-1] == 4:   # rational: the Bezier weights, and the points they weigh
+            weights = patches[..., 3]
+            if not (weights > 0).all():
+                raise _Invalid(_key(where, "weights"), "the weights in Bezier form must all be > 0 (this basis "
+                                                         "takes these weights below 0)")
+            patches = patches[..., :3] / weights[..., None]
         if not np.isfinite(patches).all():
             raise _Invalid(where, "the patches in Bezier form overflow float64")
         if matrix is not None:
@@ -807,7 +845,7 @@ class _SceneReader:
             raise _Invalid(_key(where, "sides"), f"expected 1 (the back culled) or 2, got {_describe(sides)}")
         orientation = _choice(f.get("orientation", "normal"), _key(where, "orientation"), ORIENTATIONS, "orientation")
         cull = 0 if sides == 2 else (1 if orientation == "normal" else -1)
-        return name, material, patches, st, cull
+        return name, material, patches, st, cull, weights
 
     @staticmethod
     def basis(value: Any, where: str) -> tuple:

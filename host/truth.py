@@ -288,6 +288,11 @@ def _newton(ctrl, sx, sy, u, v):
         return u, v, p[:, 2], np.maximum(np.abs(f), np.abs(g)) / np.abs(p[:, 2]), fu * gv - fv * gu
 
 
+def _weight_at(w, u, v):
+    """H = sum B_i(u) B_j(v) w_ij of weight nets w (N, 4, 4) at (u, v)."""
+    return np.einsum("ni,nij,nj->n", bernstein(np.clip(u, 0, 1)), w, bernstein(np.clip(v, 0, 1)))
+
+
 def _kept(cull, patch, det):
     """The hits on the side their patch keeps (Scene.patch_cull; cull None: every side): the
     surface faces the viewer, its normal dP/du x dP/dv towards the eye, where det d(f, g)/d(u, v)
@@ -297,16 +302,18 @@ def _kept(cull, patch, det):
     c = cull[patch]
     return (c == 0) | (c * det < 0)
 
-def _isolate(s, clip, sx, sy, near, best, hits, stats, cull=None):
+def _isolate(s, clip, sx, sy, near, best, hits, stats, cull=None, weights=None):
     """Steps 2-3 for the pairs s (dict: nets 'c' of (f, g, W), 'ray', 'patch', rectangle); a hit
-    on a side its patch culls (cull: Scene.patch_cull) is no hit."""
+    on a side its patch culls (cull: Scene.patch_cull) is no hit. weights (Scene.patch_weights):
+    rational patches, whose depth is W / H (the regions bounded by the least and largest weight)."""
+    w_lo, w_hi = (1.0, 1.0) if weights is None else (float(weights.min()), float(weights.max()))
     while len(s["lu"]):
         n = len(s["lu"])
         c = s["c"].reshape(n, 16, 3)
         F, G, W = c[..., 0], c[..., 1], c[..., 2]
         tol = ORIGIN_TOL_PX * np.abs(W).max(1)
         wmin = W.min(1)
-        live = (W.max(1) > near) & (wmin <= best[s["ray"]])
+        live = (W.max(1) > near * w_lo) & (wmin <= best[s["ray"]] * w_hi)
         for a, b in _axes(s["c"]):
             proj = a[:, None] * F + b[:, None] * G
             t = tol * np.hypot(a, b)
@@ -328,6 +335,8 @@ def _isolate(s, clip, sx, sy, near, best, hits, stats, cull=None):
                                         (ulo[k] + uhi[k]) / 2, (vlo[k] + vhi[k]) / 2)
             ok = ((res <= RESIDUAL_PX) & (u >= ulo[k] - UV_TOL) & (u <= uhi[k] + UV_TOL)
                   & (v >= vlo[k] - UV_TOL) & (v <= vhi[k] + UV_TOL))
+            if weights is not None:
+                z = z / _weight_at(weights[s["patch"][k]], u, v)
             hit = ok & (z > near) & _kept(cull, s["patch"][k], det)
             if hit.any():
                 stats["max_residual_px"] = max(stats["max_residual_px"], res[hit].max())
@@ -338,7 +347,7 @@ def _isolate(s, clip, sx, sy, near, best, hits, stats, cull=None):
             d = np.flatnonzero(deep)
             u, v = (ulo[d] + uhi[d]) / 2, (vlo[d] + vhi[d]) / 2
             p, pu, pv = _jet(clip[s["patch"][d]], u, v)
-            z = p[:, 2]
+            z = p[:, 2] if weights is None else p[:, 2] / _weight_at(weights[s["patch"][d]], u, v)
             rx, ry = sx[ray[d]], sy[ray[d]]
             det = (pu[:, 0] - rx * pu[:, 2]) * (pv[:, 1] - ry * pv[:, 2]) - (pv[:, 0] - rx * pv[:, 2]) * (pu[:, 1] - ry * pu[:, 2])
             stats["deep"] += len(d)
@@ -358,11 +367,18 @@ def _isolate(s, clip, sx, sy, near, best, hits, stats, cull=None):
 
 
 def _setup(scene, width, height, sx, sy):
+    """The view, the patches' raster-homogeneous nets (weighted where rational: W = depth * H) and
+    the bucketed regions; the regions' near plane is near * the least weight (it holds every point
+    in front of the real one)."""
     view = make_view(scene.camera, width, height)
     clip = raster_control_points(scene.patches, view)
+    lo = 1.0
+    if scene.patch_weights is not None:
+        clip = clip * scene.patch_weights[..., None]
+        lo = float(scene.patch_weights.min()) if len(clip) else 1.0
     pad = 1.0
     extent = (sx.min() - pad, sx.max() + pad, sy.min() - pad, sy.max() + pad)
-    regions = _bucket(clip, view.near, extent) if len(clip) and len(sx) else None
+    regions = _bucket(clip, view.near * lo, extent) if len(clip) and len(sx) else None
     return view, clip, regions
 
 
@@ -396,7 +412,7 @@ def cast_points(scene, width, height, sx, sy, progress=False):
             fgw = np.stack([c[..., 0] - sx[pt, None, None] * c[..., 2],
                             c[..., 1] - sy[pt, None, None] * c[..., 2], c[..., 2]], -1)
             s = dict(c=fgw, ray=pt, **{k: regions[k][r] for k in ("patch", "u0", "v0", "lu", "lv")})
-            _isolate(s, clip, sx, sy, near, best, hits, stats, scene.patch_cull)
+            _isolate(s, clip, sx, sy, near, best, hits, stats, scene.patch_cull, scene.patch_weights)
             lo = hi
             if progress and (time.monotonic() - t_last > 1.0 or lo == len(held)):
                 t_last = time.monotonic()

@@ -7,6 +7,8 @@
    Next: leaf_sort.cl buckets the leaf list by screen tile; write_leaves.cl writes the leaves.
 
    Compile-time constants (host/device.py: kernel_defines):
+     RATIONAL, WEIGHT_MIN, WEIGHT_MAX  rational pieces (write_leaves.cl): the near plane is taken at
+                     near * WEIGHT_MIN (W = depth * H), a leaf's least depth as its least W / WEIGHT_MAX
      MAX_LEVEL       uint  most halvings of the parameter range in u and in v (u0, v0 fit 32 bits)
      MAX_EYE_SPLITS  uint  most splits of a subpatch that straddles the near plane before it is
                            discarded (counted)
@@ -280,14 +282,19 @@ inline void children(work_item it, int cls, int along_u, work_item* a, work_item
    to back within a tile, so hidden leaves still find their samples covered (early z), and tile by
    tile, so that consecutive leaves touch the same z-buffer lines (32-sample tiles did best;
    docs/architecture.md, "Leaves, tile by tile, front to back"). */
+#if RATIONAL  /* depth = W / H >= W / WEIGHT_MAX: the least W so scaled bounds the leaf's depth */
+#define NEAREST_SCALE * (1.0f / WEIGHT_MAX)
+#else
+#define NEAREST_SCALE
+#endif
 inline ulong leaf_key(const float W[16], sample_box box, uint ws, uint row0)
 {
     uint tile = ((uint)max(box.j0, (int)row0) - row0) / SORT_TILE * ((ws + SORT_TILE - 1u) / SORT_TILE)
               + (uint)box.i0 / SORT_TILE;
 #if AA_AREA  /* far to near, for Catmull's area averaging (area.h) */
-    return ((ulong)tile << 32) | ~as_uint(leaf_nearest(W));
+    return ((ulong)tile << 32) | ~as_uint(leaf_nearest(W) NEAREST_SCALE);
 #else
-    return ((ulong)tile << 32) | as_uint(leaf_nearest(W));
+    return ((ulong)tile << 32) | as_uint(leaf_nearest(W) NEAREST_SCALE);
 #endif
 }
 
@@ -348,6 +355,9 @@ __kernel void bound_split(
     uint row0, uint rows,                /* the band of sample rows the frame's buffers hold */
     float near)
 {
+#if RATIONAL  /* W is the depth times the weight: the plane W = near WEIGHT_MIN holds every point in front */
+    near *= WEIGHT_MIN;
+#endif
     /* Counters, leaves and children gathered per work-group in local memory, then one global atomic
        each, so cores do not contend for the counters' cache lines. The frame is the same
        whatever order the children and leaves are appended in. */

@@ -25,6 +25,11 @@
      N_DISTANT, N_POINT, HAS_SPECULAR, SPECULAR_POWER, SPECULAR_CUTOFF, TWO_SIDED, AOV_NORMAL, AOV_UV,
      HIT_FOOTPRINT         see shading.h (write_tiles shades the samples it wins)
      JITTER          0|1   stratified samples (shading.h: sample_jitter); only with REFINE
+     RATIONAL        0|1   some pieces are rational (piece_w: their Bezier weights): clip and world
+                           patches hold the weighted points, W = depth * H; Newton's root's depth is
+                           W / H (H from the weights at its (u, v)), the near plane exact there and
+                           NEAR_LO (near * WEIGHT_MIN) before; the normal rational_normal8's
+     WEIGHT_MIN, WEIGHT_MAX  float  the least and largest weight (bound_split.cl too)
      CULL            0|1   some pieces show one side only (Scene.patch_cull, piece_cull): a sample is
                            kept where cull * det < 0, det the Jacobian's determinant of the piece's
                            projection (refine.h: refine8; without REFINE and in area averaging the
@@ -60,6 +65,18 @@ typedef int8 lane_mask;
 #define CULL_ARG
 #define CULL_OF(piece) 0
 #define CULL_PASS
+#endif
+
+#if RATIONAL  /* the argument of both kernels, and a piece's weights */
+#define WEIGHTS_ARG , __global const float* piece_w  /* in: per piece its 16 Bezier weights (Scene.patch_weights) */
+#define WEIGHTS_OF(piece) (piece_w + 16u * (piece))
+#define WEIGHTS_PASS , piece_w
+#define NEAR_LO(near) ((near) * WEIGHT_MIN)
+#else
+#define WEIGHTS_ARG
+#define WEIGHTS_OF(piece) ((__global const float*)0)
+#define WEIGHTS_PASS
+#define NEAR_LO(near) (near)
 #endif
 
 /* Whether the leaf's parameter centre lies on the side `cull` keeps (cull 0: every side). */
@@ -108,6 +125,38 @@ inline lane_mask world_normal8(const float du[3][12], const float dv[3][12], lan
     for (int c = 0; c < 3; ++c) n[c] *= k;
     return ok;
 }
+
+#if RATIONAL
+/* The unit normal of a rational patch at (u, v) in lanes: Q = sum B B w (P - eye) (the world
+   patch, homogeneous) and H = sum B B w (its weights), P - eye = Q / H, so that the tangents are
+   (Q_u H - Q H_u) / H^2 and (Q_v H - Q H_v) / H^2; as world_normal8 otherwise. */
+inline lane_mask rational_normal8(__global const world_patch* world, __global const float* wts, lanes u, lanes v,
+                                  lanes n[3])
+{
+    lanes Bu[4], Du[4], Bv[4], Dv[4];
+    cubic_basis(u, Bu, Du); cubic_basis(v, Bv, Dv);
+    lanes3 h = component_partials(wts, Bu, Du, Bv, Dv);
+    lanes3 q[3] = {component_partials(world->x, Bu, Du, Bv, Dv), component_partials(world->y, Bu, Du, Bv, Dv),
+                   component_partials(world->z, Bu, Du, Bv, Dv)};
+    lanes pu[3], pv[3];
+    for (int c = 0; c < 3; ++c) {
+        pu[c] = q[c].y * h.x - q[c].x * h.y;
+        pv[c] = q[c].z * h.x - q[c].x * h.z;
+    }
+    lanes ka = 1.0f / fmax(fmax(fabs(pu[0]), fabs(pu[1])), fmax(fabs(pu[2]), (lanes)FLT_MIN));
+    lanes kb = 1.0f / fmax(fmax(fabs(pv[0]), fabs(pv[1])), fmax(fabs(pv[2]), (lanes)FLT_MIN));
+    for (int c = 0; c < 3; ++c) { pu[c] *= ka; pv[c] *= kb; }
+    n[0] = pu[1] * pv[2] - pu[2] * pv[1];
+    n[1] = pu[2] * pv[0] - pu[0] * pv[2];
+    n[2] = pu[0] * pv[1] - pu[1] * pv[0];
+    lanes nn = n[0] * n[0] + n[1] * n[1] + n[2] * n[2];
+    lane_mask ok = isgreater(nn, 1e-12f * (pu[0] * pu[0] + pu[1] * pu[1] + pu[2] * pu[2])
+                                         * (pv[0] * pv[0] + pv[1] * pv[1] + pv[2] * pv[2]));
+    lanes k = select((lanes)0.0f, rsqrt(nn), ok);
+    for (int c = 0; c < 3; ++c) n[c] *= k;
+    return ok;
+}
+#endif
 
 /* Sample (box.i0 + col, box.j0 + row)'s position along axis 0 (x) or 1 (y) relative to the box's
    first sample cell's centre (i0 + 0.5, j0 + 0.5): col (row) on the grid, plus its jitter's offset
@@ -275,7 +324,7 @@ inline void area_leaf(__global const clip_patch* patch, sample_box box, work_ite
    frame's: its origin (Newton's) is the same whatever the band. */
 inline void write_leaf(__global const clip_patch* patch, sample_box box, work_item it, uint nearest,
                        __global const world_patch* world, uint ws, uint row0, uint rows, float near,
-                       __global ulong* zbuf, leaf_out out, leaf_counts* c, int cull)
+                       __global ulong* zbuf, leaf_out out, leaf_counts* c, int cull, __global const float* wts)
 {
 #if AA_AREA
     area_leaf(patch, box, it, world, ws, row0, rows, near, zbuf, out, c, cull);
@@ -437,7 +486,7 @@ inline void write_leaf(__global const clip_patch* patch, sample_box box, work_it
             b = select((lanes)(FOLD_STARTS_T), b, first);
         }
         lanes jac;
-        lane_mask hit = refine8(Xp, Yp, Wp, a, b, sx, sy, k2 * near, &s, &t, &depth, &err, &jac);
+        lane_mask hit = refine8(Xp, Yp, Wp, a, b, sx, sy, k2 * NEAR_LO(near), &s, &t, &depth, &err, &jac);
         if (!box.folds)  /* the lanes past the group's samples repeat its last one */
             hit &= (int8)(0, 1, 2, 3, 4, 5, 6, 7) < lanes_used;
         if (cull)  /* the side this piece shows (CULL) */
@@ -451,7 +500,21 @@ inline void write_leaf(__global const clip_patch* patch, sample_box box, work_it
         t = clamp(t, 0.0f, 1.0f);
         /* The hit's (u, v) on the patch, as commit records it, and the normal there. */
         lanes nw[3];
+#if RATIONAL  /* the depth is W / H; the exact near plane */
+        {
+            lanes Bu[4], Du[4], Bv[4], Dv[4];
+            cubic_basis(rect.u0 + s * rect.su, Bu, Du); cubic_basis(rect.v0 + t * rect.sv, Bv, Dv);
+            depth /= component_partials(wts, Bu, Du, Bv, Dv).x;
+            hit &= isgreater(depth, (lanes)near);
+            if (!any(hit)) {
+                c->rejected += (uint)(box.folds ? 1 : lanes_used);
+                continue;
+            }
+        }
+        lane_mask curved = rational_normal8(world, wts, rect.u0 + s * rect.su, rect.v0 + t * rect.sv, nw);
+#else
         lane_mask curved = world_normal8(du, dv, rect.u0 + s * rect.su, rect.v0 + t * rect.sv, nw);
+#endif
         float S[8], T[8], D[8], E[8], NX[8], NY[8], NZ[8], CR[8] = {0}, CG[8] = {0}, CB[8] = {0};
         int H[8];
         vstore8(s, 0, S); vstore8(t, 0, T); vstore8(depth, 0, D); vstore8(err, 0, E); vstore8(hit, 0, H);
@@ -540,12 +603,12 @@ inline void write_leaf(__global const clip_patch* patch, sample_box box, work_it
 /* A listed leaf, whose leaf_nearest has the float bits `nearest` (its sort key's low word). */
 inline void write_listed(__global const clip_patch* patches, leaf_record r, uint nearest,
                          __global const world_patch* world, uint ws, uint row0, uint rows, float near,
-                         __global ulong* zbuf, leaf_out out, leaf_counts* c CULL_ARG)
+                         __global ulong* zbuf, leaf_out out, leaf_counts* c CULL_ARG WEIGHTS_ARG)
 {
     work_item it = r.item;
     sample_box box = {r.i0, r.j0, r.ni, r.nj, r.folds, r.k2};
     write_leaf(patches + it.patch, box, it, nearest, world + it.patch, ws, row0, rows, near, zbuf, out, c,
-               CULL_OF(it.patch));
+               CULL_OF(it.patch), WEIGHTS_OF(it.patch));
 }
 
 /* A work-item's counts into the statistics (`counters`: global or local). */
@@ -581,7 +644,7 @@ __kernel void write_tiles(
     uint row0, uint rows,                /* the band of sample rows the z-buffer and outputs hold */
     float near,
     __global const world_patch* world    /* in: every patch, world axes, eye at the origin (normals) */
-    CULL_ARG,
+    CULL_ARG WEIGHTS_ARG,
     SHADING_ARGS,
     OUTPUT_ARGS                          /* in/out: the frame's pixels (shading.h) */
     AREA_ARGS)                           /* in/out: the pixels' runs (area.h), where AA_AREA */
@@ -605,7 +668,7 @@ __kernel void write_tiles(
 #endif
         ulong key = tile_keys[k];
         write_listed(patches, leaves[(uint)key], (uint)(key >> 32), world, ws, row0, rows, near, zbuf, &sink, &c
-                     CULL_PASS);
+                     CULL_PASS WEIGHTS_PASS);
     }
     __global uint* counters = stats;
     ADD_LEAF_STATS(c);
@@ -624,7 +687,7 @@ __kernel void write_leaves(
     uint row0, uint rows,                /* the band of sample rows the z-buffer holds */
     float near,
     __global const world_patch* world    /* in: every patch, world axes, eye at the origin (normals) */
-    CULL_ARG)
+    CULL_ARG WEIGHTS_ARG)
 {
     uint i = get_global_id(0);
     __local uint lstats[NSTATS];  /* the counts of the work-group, then one global atomic each */
@@ -637,7 +700,7 @@ __kernel void write_leaves(
     if (i < count) {
         ulong key = tile_keys[first + i];
         write_listed(patches, leaves[(uint)key], (uint)(key >> 32), world, ws, row0, rows, near, zbuf,
-                     slots + (size_t)LEAF_SAMPLES * i, &c CULL_PASS);
+                     slots + (size_t)LEAF_SAMPLES * i, &c CULL_PASS WEIGHTS_PASS);
     }
     ADD_LEAF_STATS(c);
     barrier(CLK_LOCAL_MEM_FENCE);

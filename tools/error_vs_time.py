@@ -25,7 +25,7 @@ and OUT_aa.png. --aa area adds Catmull's area averaging (sampler 'area') to the 
 
 With --texture, the sweep is the texture filter (nearest, trilinear, ewa, area) at each of --samples (default
 1,2,4) samples a pixel, on the textured scenes (teapot_photo, checker_floor): against the truth
-cast at 16 x 16 samples a pixel whose colour takes the texture bilinear at each hit's exact (s, t)
+cast at 32 x 32 samples a pixel whose colour takes the texture bilinear at each hit's exact (s, t)
 (patchcl.reference.texture_factor), box-filtered; per setting the time, the colour RMSE and the
 worst 1% of pixels (the 99th percentile of the largest channel's error). Writes OUT_texture.csv
 and OUT_texture.md.
@@ -106,6 +106,7 @@ def sweep(scene_path, size, runs, leaf_sizes, device, log):
 
 
 TRUTH_SAMPLES = 16  # per axis, the anti-aliasing truth's
+TEXTURE_TRUTH_SAMPLES = 32  # per axis, the textured truth's (each sample's texture bilinear at its exact (s, t))
 
 
 def sweep_samples(scene_path, size, runs, samples, device, log, area=False):
@@ -142,12 +143,12 @@ def sweep_samples(scene_path, size, runs, samples, device, log, area=False):
 
 def sweep_texture(scene_path, size, runs, samples, device, log):
     """Rows of the texture sweep of one scene: each texture filter at each sample count against the
-    truth at TRUTH_SAMPLES^2 samples a pixel, each sample's colour with the texture bilinear at its
-    exact (s, t) (reference.texture_factor), box-filtered into pixels."""
+    truth at TEXTURE_TRUTH_SAMPLES^2 samples a pixel, each sample's colour with the texture bilinear at
+    its exact (s, t) (reference.texture_factor), box-filtered into pixels."""
     import numpy as np
     scene = patchcl.load_scene(scene_path)
     name = Path(scene_path).stem
-    m = TRUTH_SAMPLES
+    m = TEXTURE_TRUTH_SAMPLES
     h = size * scene.height // scene.width
     log(f"{name}: casting the textured truth at {size}x{h}, {m}x{m} samples a pixel ...")
     t = truth.cast(scene, size, h, samples_per_axis=m)
@@ -173,8 +174,8 @@ def sweep_texture(scene_path, size, runs, samples, device, log):
 def markdown_texture(rows):
     cols = [("texture_filter", "texture filter"), ("samples", "samples/axis"), ("median_ms", "ms (median)"),
             ("color_rmse", "colour RMSE"), ("worst_1pct", "worst 1% (p99 abs)"), ("max_abs", "max abs")]
-    return _tables(rows, cols, lambda r: f"{r['scene']}, {r['size']} wide, against the {TRUTH_SAMPLES}x"
-                                         f"{TRUTH_SAMPLES} textured truth, box-filtered")
+    return _tables(rows, cols, lambda r: f"{r['scene']}, {r['size']} wide, against the {TEXTURE_TRUTH_SAMPLES}x"
+                                         f"{TEXTURE_TRUTH_SAMPLES} textured truth, box-filtered")
 
 
 def markdown_samples(rows):

@@ -25,6 +25,7 @@ Cases (8x8 to 24x24 pixels; the worklist budget is 1 MiB unless said, see BUDGET
   empty              a scene with no patches, 8x8
   sides              the teapot with "sides": 1 (CULL), refine; sides-gpu: atomic leaf writes
   spot               a card over a floor under a spot with a 16x16 shadow map; spot-gpu: atomic
+  rational           a rational patch (a quarter cylinder); rational-gpu: atomic leaf writes
   selftest           not a render: a kernel with an out-of-bounds write and one with a data race
 Exit status 1 if any case raised (its line says FAILED and why).
 """
@@ -118,6 +119,7 @@ def cases():
                     dict(width=16, height=16, aovs=("uv",))),
         "sides": (one_sided_teapot, dict(width=16, height=16, refine=True)),
         "spot": (spot_scene, dict(width=16, height=16)),
+        "rational": (rational_scene, dict(width=16, height=16)),
     }
 
 
@@ -125,7 +127,17 @@ DEFAULT_CASES = ["layout", "teapot", "two-pass", "chunked", "chunked-2p", "light
                  "refine", "refine-leaf", "casteljau", "catmull", "near", "near-refine", "degenerate",
                  "degenerate-refine", "collapsed", "empty", "teapot-gpu", "chunked-gpu", "refine-gpu", "tiles", "aa", "aa-gpu",
                  "bands", "bands-gpu", "area", "area-tiles", "texture", "texture-gpu", "texture-nearest",
-                 "texture-ewa", "sides", "sides-gpu", "spot", "spot-gpu"]
+                 "texture-ewa", "sides", "sides-gpu", "spot", "spot-gpu", "rational", "rational-gpu"]
+
+
+def rational_scene():
+    """A rational patch: a quarter of a cylinder, exactly (RATIONAL, piece_w)."""
+    w = np.repeat(np.array([1.0, (1 + 2 * 0.5 ** 0.5) / 3, (1 + 2 * 0.5 ** 0.5) / 3, 1.0])[:, None], 4, 1)
+    arc = [(1.0, 0.0), (1.0, 0.5523), (0.5523, 1.0), (0.0, 1.0)]
+    G = [[[-0.8 + j / 3 * 1.6, arc[i][1] - 0.5, arc[i][0] - 3.0] for j in range(4)] for i in range(4)]
+    return patchcl.scene_from_dict({
+        "camera": {"eye": [0, 1.2, 0], "look_at": [0, 0, -2.5], "up": [0, 1, 0], "fov_y": 90},
+        "objects": [{"patches": [G], "weights": [w.tolist()]}]})
 
 
 def spot_scene():
@@ -175,7 +187,8 @@ VARIANT_CASES = {"teapot-gpu": ("teapot", {"leaf_writes": "atomic"}, None),
                  "texture-nearest": ("texture", {"texture_filter": "nearest", "samples": 2}, None),
                  "texture-ewa": ("texture", {"texture_filter": "ewa"}, None),
                  "sides-gpu": ("sides", {"leaf_writes": "atomic"}, None),
-                 "spot-gpu": ("spot", {"leaf_writes": "atomic"}, None)}
+                 "spot-gpu": ("spot", {"leaf_writes": "atomic"}, None),
+                 "rational-gpu": ("rational", {"leaf_writes": "atomic"}, None)}
 
 
 def render_case(name, device=None):
