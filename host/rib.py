@@ -48,6 +48,7 @@ _SPACE = r'(?:\s+|#[^\n]*)*'   # whitespace and comments, taken with the token a
 _TOKEN = re.compile(_SPACE + r'(?:"((?:[^"\\]|\\.)*)"|\[([^\]\["#]*)\]|(\[)|(\])'
                     r'|([-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?)(?![A-Za-z_0-9.])|([A-Za-z_][A-Za-z0-9_]*))')
 _TRAILING = re.compile(_SPACE + r'$')
+_NOT_NUMBER_CHAR = re.compile(r'[^0-9eE+\-.\s]')
 _NUMBER = r'[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?'
 
 
@@ -96,7 +97,7 @@ def _build(doc, path, names):
 def tokens(text, path):
     """(kind, value, line) for each token: 'req' a request name, 'str', 'num', 'arr' (an array of
     numbers only, its values), '[' and ']' (an array holding strings)."""
-    out, pos, starts = [], 0, []
+    out, pos, starts, bodies = [], 0, [], []
     match = _TOKEN.match
     while True:
         m = match(text, pos)
@@ -106,15 +107,13 @@ def tokens(text, path):
         k = m.lastindex
         starts.append(m.start(k))
         v = m.group(k)
-        if k == 2:   # an array without strings: its numbers at once
-            try:
-                out.append(("arr", np.array(v.split(), dtype=np.float64), 0))
-            except ValueError:
-                bad = next(x for x in v.split() if not re.fullmatch(_NUMBER, x))
-                raise RibError(f"{path}:{text.count(chr(10), 0, m.start(k) + v.find(bad)) + 1}: {bad!r} is not a "
-                               f"number") from None
+        if k == 2:   # an array without strings: its numbers converted with every other's, below
+            out.append(("arr", len(bodies), 0))
+            bodies.append((v, m.start(k)))
         elif k == 1:
-            out.append(("str", re.sub(r"\\(.)", lambda e: {"n": "\n", "t": "\t"}.get(e.group(1), e.group(1)), v), 0))
+            if "\\" in v:
+                v = re.sub(r"\\(.)", lambda e: {"n": "\n", "t": "\t"}.get(e.group(1), e.group(1)), v)
+            out.append(("str", v, 0))
         elif k == 5:
             out.append(("num", float(v), 0))
         elif k == 6:
@@ -124,10 +123,36 @@ def tokens(text, path):
     if pos < len(text) and not _TRAILING.match(text, pos):
         pos = re.compile(_SPACE).match(text, pos).end()
         raise RibError(f"{path}:{text.count(chr(10), 0, pos) + 1}: unexpected {text[pos]!r}")
+    arrays = _arrays(bodies, text, path)
+    out = [(kind, arrays[value], 0) if kind == "arr" else t for t in out for kind, value, _ in (t,)]
     newlines = np.flatnonzero(np.frombuffer(text.encode("utf-8", "surrogatepass"), np.uint8) == 10) if text.isascii() \
         else np.array([i for i, c in enumerate(text) if c == "\n"], dtype=np.int64)
     lines = np.searchsorted(newlines, np.asarray(starts, dtype=np.int64)) + 1
     return [(kind, value, int(line)) for (kind, value, _), line in zip(out, lines.tolist())]
+
+
+def _arrays(bodies, text, path):
+    """The numbers of each numbers-only array body [(text, offset)], parsed together (one C pass:
+    numpy's text reader), each a float64 array; a body that is not all numbers is an error naming
+    its line."""
+    if not bodies:
+        return []
+    counts = np.array([len(b.split()) for b, _ in bodies])
+    joined = " ".join(b for b, _ in bodies)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", DeprecationWarning)   # numpy's note where the text stops early
+            flat = np.fromstring(joined, dtype=np.float64, sep=" ")
+    except ValueError:   # text that is not a number
+        flat = np.zeros(0)
+    # every word a number: only number characters, and as many numbers read as words
+    if len(flat) != counts.sum() or _NOT_NUMBER_CHAR.search(joined):
+        for b, at in bodies:   # the first body that is not all numbers
+            bad = next((x for x in b.split() if not re.fullmatch(_NUMBER, x)), None)
+            if bad is not None:
+                raise RibError(f"{path}:{text.count(chr(10), 0, at + b.find(bad)) + 1}: {bad!r} is not a number")
+        raise RibError(f"{path}: an array's numbers do not read")
+    return np.split(flat, np.cumsum(counts)[:-1])
 
 
 def requests(toks, path):
@@ -245,7 +270,16 @@ class _Reader:
         except (OSError, UnicodeDecodeError) as e:
             reason = e.strerror if isinstance(e, OSError) and e.strerror else str(e)
             raise RibError(f"{path}: cannot read: {reason}") from None
+        run = []   # consecutive plain Patch requests, taken together (_patch_run)
         for name, args, line in requests(tokens(text, path), path):
+            if (name == "Patch" and len(args) == 3 and args[1] == "P" and isinstance(args[2], np.ndarray)
+                    and len(args[2]) == (48 if args[0] == "bicubic" else 12 if args[0] == "bilinear" else -1)
+                    and (not run or run[0][0] == args[0]) and self.world is not None):
+                run.append((args[0], args[2], line))
+                continue
+            if run:
+                self._patch_run(run, path)
+                run = []
             where = f"{path}:{line}"
             handler = getattr(self, "r_" + name, None)
             if name in NO_ARGUMENTS and args:
@@ -263,6 +297,22 @@ class _Reader:
                 self.warn(where, f"{name} is outside patchcl's RIB subset: skipped")
             else:
                 raise RibError(f"{where}: unknown request {name!r}")
+        if run:
+            self._patch_run(run, path)
+
+    def _patch_run(self, run, path):
+        """Consecutive `Patch "bicubic"|"bilinear" "P" [...]` requests (the same attributes and
+        transform): as r_Patch each, but their points in one array and one object."""
+        pts = np.stack([r[1] for r in run])
+        where = f"{path}:{run[0][2]}"
+        if not np.isfinite(pts).all():
+            k = int(np.flatnonzero(~np.isfinite(pts).all(1))[0])
+            raise RibError(f"{path}:{run[k][2]}: P: numbers must be finite")
+        n = 4 if run[0][0] == "bicubic" else 2
+        obj = {"patches": pts.reshape(len(run), n, n, 3).transpose(0, 2, 1, 3), "type": run[0][0]}
+        if n == 4:
+            obj["basis"] = self._basis_json()
+        self._geometry(obj, where)
 
     def finish(self):
         if self.stack:
