@@ -50,7 +50,7 @@ def test_the_rational_cylinder_is_exact_on_the_host():
     np.testing.assert_allclose(np.hypot(p[:, 1] + 0.5, p[:, 2] + 3.0), 1.0, rtol=0, atol=1e-13)
 
 
-@pytest.mark.parametrize("leaf_writes", ["owned", "atomic"])
+@pytest.mark.parametrize("leaf_writes", ["owned", pytest.param("atomic", marks=pytest.mark.slow)])
 def test_rational_render_matches_the_rational_truth(leaf_writes):
     """Coverage differs only on the true silhouette's boundary; where both hit inside it, depth to
     1e-6 relative (W / H in float32) and the normal (Q_u H - Q H_u) x (Q_v H - Q H_v) to 0.05 degree."""

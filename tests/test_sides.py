@@ -15,8 +15,9 @@ FACING = flat_patch([(-1, -1, -3), (1, -1, -3), (-1, 1, -3), (1, 1, -3)])  # dP/
 
 
 @pytest.mark.parametrize("opts", [dict(leaf_writes="owned"), dict(leaf_writes="atomic"),
-                                  dict(leaf_writes="owned", refine=False), dict(leaf_writes="atomic", refine=False),
-                                  dict(aa="area"), dict(samples=2)])
+                                  pytest.param(dict(leaf_writes="owned", refine=False), marks=pytest.mark.slow),
+                                  pytest.param(dict(leaf_writes="atomic", refine=False), marks=pytest.mark.slow),
+                                  pytest.param(dict(aa="area"), marks=pytest.mark.slow), dict(samples=2)])
 @pytest.mark.parametrize("orientation, seen", [("normal", True), ("reverse", False)])
 def test_a_facing_patch_shows_only_its_front(opts, orientation, seen):
     d = scene_dict([FACING], width=16, height=16)
