@@ -18,7 +18,7 @@ setup(
     package_dir={"patchcl": "host", "patchcl.kernels": "kernels", "patchcl.scenes": "scenes"},
     package_data={"patchcl.kernels": ["*.cl", "*.h"],
                   "patchcl.scenes": ["*.json", "*.bpt", "textures/*.png", "textures/*.md"]},
-    install_requires=["numpy>=1.22", "pyopencl[pocl]>=2022.1", "OpenImageIO>=2.5"],
+    install_requires=["numpy>=1.22", "pyopencl[pocl]>=2022.1", "OpenImageIO>=2.5", "fileseq>=1.15", "tqdm>=4.60"],
     extras_require={"test": ["pytest>=7"]},
     entry_points={"console_scripts": ["patchcl = patchcl.cli:main"]},
 )

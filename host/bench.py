@@ -119,6 +119,11 @@ def add_arguments(parser):
                              "a Patch request in its own AttributeBegin with a Translate), time reading it "
                              "(patchcl.rib.read_rib) against rendering it at the first size, and report the ratio "
                              "(default: 0, off; the issue's check is 10000)")
+    parser.add_argument("--sequence", type=int, default=0, metavar="FRAMES",
+                        help="also render a FRAMES-frame turntable of the scene at the first size through the "
+                             "batch loop (patchcl render --frames: one Renderer, PNG files written while the next "
+                             "frame renders) and report frames per second and the time per frame against the "
+                             "single-frame median of this run (default: 0, off)")
     parser.add_argument("-q", "--quiet", action="store_true", help="no progress lines on stderr")
     add_flags(parser, "bench", prefix="render option: ")
     return parser
@@ -445,6 +450,30 @@ def run_peer(python, script, bpt, level, w, h, reps, warmup, prefix, timeout=300
         return None, f"unreadable peer output: {p.stdout.strip()[-200:]!r}"
 
 
+def bench_sequence(args, base, report):
+    """A turntable of args.sequence frames of the scene at the first size through the batch loop
+    (host/batch.py: render_frames, PNGs into a temporary folder): frames per second, and the time
+    per frame against this run's single-frame median (setup amortised, writing overlapped)."""
+    from .batch import Animation, render_frames
+    from . import write_image
+    w, h = args.sizes[0]
+    doc = json.loads(Path(args.scene).read_text(encoding="utf-8-sig"))
+    doc["animation"] = {"turntable": {"frames": args.sequence}}
+    anim = Animation(doc, str(args.scene))
+    opts = dataclasses.replace(base, width=w, height=h)
+    single = next((s["total_ms"]["median"] for d in report["devices"] for s in d.get("sizes", ())
+                   if (s["width"], s["height"]) == (w, h)), None)
+    with tempfile.TemporaryDirectory() as d:
+        jobs = [(f, (lambda f=f: anim.scene(f)), [(str(Path(d) / f"f.{f:04d}.png"), None)])
+                for f in range(1, args.sequence + 1)]
+        s = render_frames(jobs, opts, quiet=True, write=lambda p, r, c: write_image(p, r))
+    per = 1e3 * s["seconds"] / max(1, s["rendered"])
+    _say(args, f"sequence of {s['rendered']} frames at {w}x{h}: {s['rendered'] / s['seconds']:.1f} frames/s")
+    return {"frames": s["rendered"], "failed": len(s["failed"]), "size": f"{w}x{h}", "seconds": s["seconds"],
+            "fps": s["rendered"] / s["seconds"], "ms_per_frame": per, "single_frame_ms_median": single,
+            "ratio": per / single if single else None}
+
+
 def bench_rib_parse(scene, args, base):
     """Read a RIB file of about args.rib_parse patches (the scene's in a grid of copies) and render
     what it read at the first size: the times (minimum of args.runs) and their ratio."""
@@ -588,6 +617,8 @@ def bench(scene, args, base):
         results.update({(spec, size): r for size, r in res.items()})
     if args.rib_parse:
         report["rib_parse"] = bench_rib_parse(scene, args, base)
+    if args.sequence:
+        report["sequence"] = bench_sequence(args, base, report)
     if args.peers:      # right after our runs, so that the ratios come from runs close in time
         report["peers"] = bench_peers(scene, args, base, [d for d in report["devices"] if "sizes" in d], results)
     for row in report["devices"]:
@@ -715,6 +746,11 @@ def markdown(report):
                     L.append(f"| | {e['level']} | peer warning: {e['warning']} |")
         if "error" in peers:
             L += ["", f"peer: {peers['error']}; skipped" + (" the rest" if peers["runs"] else "")]
+    if "sequence" in report:
+        q = report["sequence"]
+        L += ["", f"sequence: a {q['frames']}-frame turntable at {q['size']} through the batch loop (PNG files "
+                  f"written while the next frame renders): {q['fps']:.2f} frames/s, {q['ms_per_frame']:.1f} ms a frame"
+              + (f", {q['ratio']:.2f}x the single-frame median of this run" if q["ratio"] else "")]
     if "rib_parse" in report:
         r = report["rib_parse"]
         L += ["", f"RIB input: a file of {r['patches']} patches ({r['bytes'] / 2**20:.1f} MiB) read in "

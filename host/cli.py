@@ -42,6 +42,16 @@ def build_parser():
                         "error of the render against it (patchcl.metrics)")
     r.add_argument("--verify-max-seconds", type=float, default=300.0, metavar="SECONDS",
                    help="refuse --verify when the truth is estimated to take longer than this (default: 300)")
+    r.add_argument("--frames", metavar="RANGE",
+                   help="render a sequence: frames in fileseq's grammar (1-240x2, 1,5,9, -10-10), of the JSON "
+                        "scene's animation or of a RIB file's FrameBegin numbers; -o then names each frame by "
+                        "%%04d or #### (a digit a #); frames whose output exists are skipped (--overwrite), a "
+                        "frame that fails is reported and the rest go on (exit status 1)")
+    r.add_argument("--overwrite", action="store_true",
+                   help="with --frames: render frames whose output already exists too (default: skip them)")
+    r.add_argument("--json-log", metavar="FILE",
+                   help="with --frames: append one JSON line per frame to FILE (frame, files, status, ms, reason, "
+                        "stats)")
     add_flags(r, "render")
     sub.add_parser("devices", help="list OpenCL platforms and devices",
                    description="List OpenCL platforms and devices with the P:D indices that --device "
@@ -77,27 +87,40 @@ RIB_CHANNELS = {"rgb": ("R", "G", "B"), "rgba": ("R", "G", "B", "A"), "z": ("Z",
 
 
 def _jobs(args):
-    """[(scene getter, [(output path, channels or None)], frame)]: one for a JSON scene, one per RIB
-    frame (frame: its RibFrame, else None)."""
+    """[(frame number, scene getter, [(output path, channels or None)], RibFrame or None)]: one for a
+    JSON scene (a frame each of --frames), one per RIB frame (those --frames names)."""
     from . import load_scene
+    from .batch import frame_list, load_animation, output_name
+    wanted = frame_list(args.frames) if args.frames else None
     if not args.scene.lower().endswith(".rib"):
         if not args.output:
             raise ValueError("render: -o/--output is required for a JSON scene")
-        scene = load_scene(args.scene)
-        return [(lambda: scene, [(args.output, None)], None)]
+        if wanted is None:
+            scene = load_scene(args.scene)
+            return [(None, lambda: scene, [(args.output, None)], None)]
+        anim = load_animation(args.scene)
+        return [(f, lambda f=f: anim.scene(f), [(output_name(args.output, f), None)], None) for f in wanted]
     from .rib import read_rib
     frames = read_rib(args.scene)
-    if args.output:
-        if len(frames) > 1:
-            raise ValueError(f"render: -o names one file, and {args.scene} has {len(frames)} frames: leave -o "
-                             f"out, and each frame writes its Display")
-        return [(lambda: frames[0].scene, [(args.output, None)], frames[0])]
+    if wanted is not None:
+        missing = sorted(set(wanted) - {f.number for f in frames})
+        if missing:
+            raise ValueError(f"--frames: {args.scene} has no frame {missing[0]} (its frames: "
+                             f"{', '.join(str(f.number) for f in frames[:20])})")
+        frames = [f for f in frames if f.number in set(wanted)]
     jobs = []
     for f in frames:
-        if not f.displays:
+        if args.output:
+            if len(frames) > 1 and wanted is None:
+                raise ValueError(f"render: -o names one file, and {args.scene} has {len(frames)} frames: leave -o "
+                                 f"out, and each frame writes its Display")
+            outputs = [(output_name(args.output, f.number) if wanted is not None else args.output, None)]
+        elif not f.displays:
             raise ValueError(f"{args.scene}: frame {f.number} has no Display and no -o names its output")
-        jobs.append((lambda f=f: f.scene, [(name, "shadow" if kind in ("zfile", "shadow") else RIB_CHANNELS[mode])
-                                            for name, kind, mode in f.displays], f))
+        else:
+            outputs = [(name, "shadow" if kind in ("zfile", "shadow") else RIB_CHANNELS[mode])
+                       for name, kind, mode in f.displays]
+        jobs.append((f.number if wanted is not None or len(frames) > 1 else None, lambda f=f: f.scene, outputs, f))
     return jobs
 
 
@@ -107,16 +130,61 @@ def _render(args):
         raise ValueError(f"--verify-max-seconds: expected a number of seconds > 0, got {args.verify_max_seconds:g}")
     if args.output:
         check_output_path(args.output)
+    if not args.frames and (args.overwrite or args.json_log):
+        raise ValueError("--overwrite and --json-log go with --frames (a sequence)")
     jobs = _jobs(args)
     from .output import check_folder
-    for _, outputs, _ in jobs:  # every output's format and folder, before the first render
+    for _, _, outputs, _ in jobs:  # every output's format and folder, before the first render
         for path, channels in outputs:
             (check_folder if channels == "shadow" else check_output_path)(path)   # a map is EXR by any name
-    for get_scene, outputs, frame in jobs:
+    if args.json_log:
+        check_folder(args.json_log)
+    if args.frames:
+        return _render_sequence(args, jobs)
+    for _, get_scene, outputs, frame in jobs:
         for source, target, where in (frame.make_shadows if frame else ()):
             _make_shadow(source, target, where)
         _render_one(args, get_scene(), outputs, frame)
     return 0
+
+
+def _render_sequence(args, jobs):
+    """--frames: the frames in order on one Renderer (host/batch.py: render_frames); exit status 1
+    if any failed."""
+    from .batch import render_frames, summary_line
+    if args.verify or args.stats:
+        raise ValueError("--verify and --stats render one frame: leave --frames out")
+    options = from_args(args, "render")
+
+    def scene_of(get_scene, frame):
+        def get():
+            for source, target, where in (frame.make_shadows if frame else ()):
+                _make_shadow(source, target, where)
+            return get_scene()
+        return get
+
+    def write(path, result, how):   # how: (channels, the RibFrame or None)
+        _write_output(path, result, how[0], how[1], options.aovs)
+        _state["written"] = path
+
+    summary = render_frames([(n, scene_of(g, f), [(p, (c, f)) for p, c in outs]) for n, g, outs, f in jobs],
+                            options, overwrite=args.overwrite, quiet=args.quiet, json_log=args.json_log, write=write)
+    if not args.quiet or summary["failed"]:
+        print(summary_line(summary), file=sys.stderr)
+    return 1 if summary["failed"] else 0
+
+
+def _write_output(path, result, channels, frame, aovs):
+    """One output of a render: an image (write_image, channels as a Display's mode), or where
+    channels is "shadow" the frame's depth as a shadow map in the RIB's world (host/shadow.py)."""
+    from . import write_image
+    if channels == "shadow":
+        from .shadow import ShadowMap, write_map
+        m = result.view.raster_from_world @ frame.ours_from_rib
+        m[:2] /= result.stats.samples   # from the sample raster to the pixels'
+        write_map(path, ShadowMap(z=result.z, raster_from_world=m))
+    else:
+        write_image(path, result, aovs=aovs, channels=channels)
 
 
 def _make_shadow(source, target, where):
@@ -163,13 +231,7 @@ def _render_one(args, scene, outputs, frame=None):
                              f"smaller --width/--height or raise the limit")
     result = render(scene, options)
     for path, channels in outputs:
-        if channels == "shadow":   # a depth map from this frame's camera, in the RIB's world
-            from .shadow import ShadowMap, write_map
-            m = result.view.raster_from_world @ frame.ours_from_rib
-            m[:2] /= result.stats.samples   # from the sample raster to the pixels'
-            write_map(path, ShadowMap(z=result.z, raster_from_world=m))
-        else:
-            write_image(path, result, aovs=written_aovs, channels=channels)
+        _write_output(path, result, channels, frame, written_aovs)
         _state["written"] = path
     if args.stats:
         print(result.stats.table())

@@ -164,7 +164,7 @@ class Scene:
 LIGHT_KINDS = ("ambient", "distant", "point", "spot")
 DEFAULT_MATERIAL = Material(name="default")
 
-_TOP_KEYS = ("image", "camera", "lights", "materials", "objects")
+_TOP_KEYS = ("image", "camera", "lights", "materials", "objects", "animation")  # animation: host/batch.py
 _IMAGE_KEYS = ("width", "height", "background", "samples", "sampler", "filter", "filter_width", "exposure")
 _CAMERA_KEYS = ("eye", "look_at", "up", "fov_y", "near")
 _LIGHT_KEYS = {

@@ -58,14 +58,16 @@ def _map_near(light):
 
 def make_map(renderer, scene, light, options):
     """Render the shadow map of a spot light of `scene` (Light.shadow.resolution square) with the
-    renderer: the scene from the light, untextured, unlit but for an ambient light (only depth is
-    read), at one sample a pixel; returns a ShadowMap."""
+    renderer: the scene from the light, untextured (only depth is read), at one sample a pixel;
+    returns a ShadowMap."""
     n = light.shadow.resolution
     camera = light_camera(light)
     materials = tuple(dataclasses.replace(m, texture=None) for m in scene.materials)
     from .scene import Light
-    from_light = dataclasses.replace(scene, camera=camera, lights=(Light(kind="ambient"),), materials=materials,
-                                     width=n, height=n, samples=1)
+    # One distant light, whose shading nothing reads: an unlit build trips Oclgrind's interpreter
+    # (docs/architecture.md, Known limits in detail), and this pass is checked under it too.
+    from_light = dataclasses.replace(scene, camera=camera, lights=(Light(kind="distant", to_light=(0.0, 0.0, 1.0)),),
+                                     materials=materials, width=n, height=n, samples=1)
     opts = dataclasses.replace(options, width=n, height=n, samples=1, aovs=(), aa="samples", filter=None,
                                filter_width=None, sampler=None, progress=False)
     result = renderer.render(from_light, opts)
