@@ -91,6 +91,25 @@ inline bool centre_kept(const float X[16], const float Y[16], const float W[16],
 
 #define HULL_MARGIN 0.01f  /* samples: beyond REFINE_TOL and the EDGE_TOL overhang (3e-5 of a leaf) */
 
+/* normalize(pu x pv) in lanes, each tangent scaled to about 1 first (no underflow or overflow at any
+   scene scale); 0 where the cross product vanishes against the tangents. Returns the lanes (-1)
+   where it does not. */
+inline lane_mask unit_normal8(lanes pu[3], lanes pv[3], lanes n[3])
+{
+    lanes ka = 1.0f / fmax(fmax(fabs(pu[0]), fabs(pu[1])), fmax(fabs(pu[2]), (lanes)FLT_MIN));
+    lanes kb = 1.0f / fmax(fmax(fabs(pv[0]), fabs(pv[1])), fmax(fabs(pv[2]), (lanes)FLT_MIN));
+    for (int c = 0; c < 3; ++c) { pu[c] *= ka; pv[c] *= kb; }
+    n[0] = pu[1] * pv[2] - pu[2] * pv[1];
+    n[1] = pu[2] * pv[0] - pu[0] * pv[2];
+    n[2] = pu[0] * pv[1] - pu[1] * pv[0];
+    lanes nn = n[0] * n[0] + n[1] * n[1] + n[2] * n[2];
+    lane_mask ok = isgreater(nn, 1e-12f * (pu[0] * pu[0] + pu[1] * pu[1] + pu[2] * pu[2])
+                                         * (pv[0] * pv[0] + pv[1] * pv[1] + pv[2] * pv[2]));
+    lanes k = select((lanes)0.0f, rsqrt(nn), ok);
+    for (int c = 0; c < 3; ++c) n[c] *= k;
+    return ok;
+}
+
 /* The unit normal normalize(dP/du x dP/dv) of the world patch at (u, v), one point per lane, from
    its difference nets du (3 x 4: rows i + 1 minus i) and dv (4 x 3) as in bezier.h: evaluate_jet
    and surface_normal (the same float32 precision as evaluating the patch in shading); 0 where the
@@ -111,19 +130,7 @@ inline lane_mask world_normal8(const float du[3][12], const float dv[3][12], lan
             b += Bu[i] * (Ev[0] * dv[c][3 * i] + Ev[1] * dv[c][3 * i + 1] + Ev[2] * dv[c][3 * i + 2]);
         pu[c] = a; pv[c] = b;
     }
-    /* each tangent scaled to about 1 (no underflow or overflow at any scene scale) */
-    lanes ka = 1.0f / fmax(fmax(fabs(pu[0]), fabs(pu[1])), fmax(fabs(pu[2]), (lanes)FLT_MIN));
-    lanes kb = 1.0f / fmax(fmax(fabs(pv[0]), fabs(pv[1])), fmax(fabs(pv[2]), (lanes)FLT_MIN));
-    for (int c = 0; c < 3; ++c) { pu[c] *= ka; pv[c] *= kb; }
-    n[0] = pu[1] * pv[2] - pu[2] * pv[1];
-    n[1] = pu[2] * pv[0] - pu[0] * pv[2];
-    n[2] = pu[0] * pv[1] - pu[1] * pv[0];
-    lanes nn = n[0] * n[0] + n[1] * n[1] + n[2] * n[2];
-    lane_mask ok = isgreater(nn, 1e-12f * (pu[0] * pu[0] + pu[1] * pu[1] + pu[2] * pu[2])
-                                         * (pv[0] * pv[0] + pv[1] * pv[1] + pv[2] * pv[2]));
-    lanes k = select((lanes)0.0f, rsqrt(nn), ok);
-    for (int c = 0; c < 3; ++c) n[c] *= k;
-    return ok;
+    return unit_normal8(pu, pv, n);
 }
 
 #if RATIONAL
@@ -143,18 +150,7 @@ inline lane_mask rational_normal8(__global const world_patch* world, __global co
         pu[c] = q[c].y * h.x - q[c].x * h.y;
         pv[c] = q[c].z * h.x - q[c].x * h.z;
     }
-    lanes ka = 1.0f / fmax(fmax(fabs(pu[0]), fabs(pu[1])), fmax(fabs(pu[2]), (lanes)FLT_MIN));
-    lanes kb = 1.0f / fmax(fmax(fabs(pv[0]), fabs(pv[1])), fmax(fabs(pv[2]), (lanes)FLT_MIN));
-    for (int c = 0; c < 3; ++c) { pu[c] *= ka; pv[c] *= kb; }
-    n[0] = pu[1] * pv[2] - pu[2] * pv[1];
-    n[1] = pu[2] * pv[0] - pu[0] * pv[2];
-    n[2] = pu[0] * pv[1] - pu[1] * pv[0];
-    lanes nn = n[0] * n[0] + n[1] * n[1] + n[2] * n[2];
-    lane_mask ok = isgreater(nn, 1e-12f * (pu[0] * pu[0] + pu[1] * pu[1] + pu[2] * pu[2])
-                                         * (pv[0] * pv[0] + pv[1] * pv[1] + pv[2] * pv[2]));
-    lanes k = select((lanes)0.0f, rsqrt(nn), ok);
-    for (int c = 0; c < 3; ++c) n[c] *= k;
-    return ok;
+    return unit_normal8(pu, pv, n);
 }
 #endif
 
