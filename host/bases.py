@@ -50,9 +50,12 @@ def basis_matrix(name_or_matrix, step=None):
 def to_bezier(G, Mu, Mv):
     """Bezier control points (..., 4, 4, 3) of patches with geometry G (..., 4, 4, 3) in bases Mu
     (along u, the first index) and Mv (along v), in float64."""
+    G = np.asarray(G, dtype=np.float64)
+    if np.array_equal(Mu, BEZIER) and np.array_equal(Mv, BEZIER):   # the points as given, bit for bit
+        return G.copy()
     Au = BEZIER_INVERSE @ Mu  # 4 x 4: Bezier rows from geometry rows
     Av = BEZIER_INVERSE @ Mv
-    return np.einsum("ai,...ijc,bj->...abc", Au, np.asarray(G, dtype=np.float64), Av)
+    return np.einsum("ai,...ijc,bj->...abc", Au, G, Av)
 
 
 def bilinear_to_bezier(corners):

@@ -59,8 +59,9 @@ def test_catmull_rom_interpolates_its_inner_control_points():
 
 
 def test_bezier_basis_is_the_identity_conversion():
+    """Bezier patches keep their points bit for bit (the frames of Bezier scenes are as before)."""
     G = RNG.normal(size=(4, 4, 3))
-    np.testing.assert_allclose(to_bezier(G, BASES["bezier"][0], BASES["bezier"][0]), G, rtol=0, atol=1e-14)
+    np.testing.assert_array_equal(to_bezier(G, BASES["bezier"][0], BASES["bezier"][0]), G)
 
 
 @pytest.mark.parametrize("n, step, periodic, bilinear, want", [
