@@ -142,7 +142,7 @@ def test_a_failing_frame_does_not_stop_the_others(tmp_path):
     assert sorted(os.listdir(tmp_path)) == ["f.0001.png", "f.0002.png", "f.0004.png", "f.0005.png", "s.json"]
 
 
-@pytest.mark.parametrize("how", [signal.SIGINT, signal.SIGKILL])
+@pytest.mark.parametrize("how", [signal.SIGINT, pytest.param(signal.SIGKILL, marks=pytest.mark.slow)])
 def test_a_killed_sequence_leaves_whole_files_and_resumes(tmp_path, how):
     """Killed once the first frames are written: every file under a final name reads whole, no
     temporary file stays behind after SIGINT (one line, status 130), and a second run renders

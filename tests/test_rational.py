@@ -70,6 +70,7 @@ def test_rational_render_matches_the_rational_truth(leaf_writes):
     assert np.abs(t.z[inner] - r.z[inner]).max() < 1e-5
 
 
+@pytest.mark.slow
 def test_the_same_weight_everywhere_is_the_polynomial_patch():
     """Weights all 2 give the surface of the unweighted control points: the same coverage, depth to
     float32 rounding (W is twice as large and divided by H = 2)."""

@@ -58,7 +58,7 @@ def test_spot_falloff_against_the_reference(cone, delta, beam):
     assert np.abs(r.color[inner] - t.color[inner]).max() <= 1e-4 * t.color.max() + 1e-6
 
 
-@pytest.mark.parametrize("resolution", [128, 512])
+@pytest.mark.parametrize("resolution", [128, pytest.param(512, marks=pytest.mark.slow)])
 def test_shadow_outline_matches_the_shadow_rays(resolution):
     """A card over a floor under a shadowed spot: the pixels in shadow (black: no ambient light)
     are the truth's, whose colour takes a shadow ray per sample, but within a pixel and the map's

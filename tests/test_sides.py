@@ -28,7 +28,7 @@ def test_a_facing_patch_shows_only_its_front(opts, orientation, seen):
     np.testing.assert_array_equal(r.alpha, two.alpha if seen else 0 * two.alpha)
 
 
-@pytest.mark.parametrize("orientation", ["normal", "reverse"])
+@pytest.mark.parametrize("orientation", ["normal", pytest.param("reverse", marks=pytest.mark.slow)])
 def test_one_sided_teapot_against_the_culling_truth(teapot, orientation):
     """Newell's teapot's normals point inward: `normal` shows the insides of its far walls (and of
     the spout and handle), `reverse` its outside. Coverage differs from the float64 ray cast with the
