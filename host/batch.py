@@ -19,7 +19,6 @@ first and last key).
 """
 import copy
 import json
-import math
 import os
 import queue
 import sys
@@ -28,7 +27,7 @@ import time
 
 import numpy as np
 
-from .scene import SceneError, load_scene, scene_from_dict
+from .scene import _rotation, load_scene, scene_from_dict
 
 INTERPOLATIONS = ("linear", "catmull-rom")
 
@@ -185,7 +184,7 @@ class Animation:
             i = int(np.searchsorted(frames, frame, side="right")) - 1
             (f0, v0), (f1, v1) = ks[i], ks[i + 1]
             t = (frame - f0) / (f1 - f0)
-            if self.interpolation == "linear" or len(ks) < 2:
+            if self.interpolation == "linear":
                 out[p] = v0 + t * (v1 - v0)
             else:   # Catmull-Rom through the keys, the ends' neighbours mirrored
                 vm = ks[i - 1][1] if i > 0 else 2 * v0 - v1
@@ -206,11 +205,8 @@ class Animation:
             n = np.linalg.norm(axis)
             if not n > 0:
                 raise BatchError(f"{self.path}: animation.turntable.axis: must be a non-zero vector")
-            k = axis / n
-            a = 2 * math.pi * (frame - self.turntable.get("first", 1)) / self.turntable["frames"]
-            r = eye - at   # Rodrigues: r rotated by a about k
-            r = r * math.cos(a) + np.cross(k, r) * math.sin(a) + k * (k @ r) * (1 - math.cos(a))
-            cam["eye"] = (at + r).tolist()
+            degrees = 360.0 * (frame - self.turntable.get("first", 1)) / self.turntable["frames"]
+            cam["eye"] = (at + _rotation(degrees, axis / n) @ (eye - at)).tolist()   # the scene's "rotate"
         return doc
 
     def scene(self, frame):
@@ -331,7 +327,7 @@ def render_frames(jobs, options, *, overwrite=False, quiet=False, json_log=None,
             t0 = time.perf_counter()
             try:
                 result = render(get_scene(), options)
-            except (SceneError, BatchError, ValueError, RuntimeError, OSError) as e:
+            except (ValueError, RuntimeError, OSError) as e:   # SceneError and BatchError among them
                 summary["failed"].append((frame, _reason(e)))
                 record(frame, "FAILED", paths, reason=_reason(e))
                 continue
@@ -351,7 +347,7 @@ def render_frames(jobs, options, *, overwrite=False, quiet=False, json_log=None,
 
 def _reason(e):
     text = " ".join(str(e).split())
-    return text if isinstance(e, (SceneError, BatchError, ValueError, OSError)) else f"{type(e).__name__}: {text}"
+    return text if isinstance(e, (ValueError, OSError)) else f"{type(e).__name__}: {text}"
 
 
 def summary_line(s):

@@ -615,12 +615,12 @@ def bench(scene, args, base):
             continue
         report["devices"].append(row)
         results.update({(spec, size): r for size, r in res.items()})
+    if args.peers:      # right after our runs, so that the ratios come from runs close in time
+        report["peers"] = bench_peers(scene, args, base, [d for d in report["devices"] if "sizes" in d], results)
     if args.rib_parse:
         report["rib_parse"] = bench_rib_parse(scene, args, base)
     if args.sequence:
         report["sequence"] = bench_sequence(args, base, report)
-    if args.peers:      # right after our runs, so that the ratios come from runs close in time
-        report["peers"] = bench_peers(scene, args, base, [d for d in report["devices"] if "sizes" in d], results)
     for row in report["devices"]:
         if args.latency and "sizes" in row:
             _say(args, f"{row['device'].split(' (')[0]}: first-render latency in fresh processes (cold, cached)")

@@ -197,7 +197,7 @@ def _make_shadow(source, target, where):
 
 
 def _render_one(args, scene, outputs, frame=None):
-    from . import memory, render, write_image
+    from . import memory, render
     from .device import select_device
     from .output import format_kind
     from .render import check_frame, sampling

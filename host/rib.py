@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .bases import BASES, BasisError, patch_count
-from .scene import SceneError, SceneWarning, scene_from_dict
+from .scene import SceneError, SceneWarning, _rotation, _unit, scene_from_dict
 
 FLIP = np.diag([1.0, 1.0, -1.0, 1.0])  # RenderMan's left-handed camera space -> ours
 MAX_ARCHIVE_DEPTH = 16
@@ -208,24 +208,6 @@ def _nums(value, where, count=None, what="numbers"):
     return value
 
 
-def _rotation(angle, axis):
-    a = np.asarray(axis, dtype=np.float64)
-    n = np.linalg.norm(a)
-    if n == 0:
-        raise ValueError("the rotation axis must be non-zero")
-    x, y, z = a / n
-    c, s = math.cos(math.radians(angle)), math.sin(math.radians(angle))
-    m = np.eye(4)
-    m[:3, :3] = [[c + x * x * (1 - c), x * y * (1 - c) - z * s, x * z * (1 - c) + y * s],
-                 [y * x * (1 - c) + z * s, c + y * y * (1 - c), y * z * (1 - c) - x * s],
-                 [z * x * (1 - c) - y * s, z * y * (1 - c) + x * s, c + z * z * (1 - c)]]
-    return m
-
-
-def _same(a, b):
-    return a == b if not isinstance(a, np.ndarray) else np.array_equal(a, b)
-
-
 def _our_orientation(orientation, object_to_camera):
     """A Sides 1 primitive's `orientation` key: which side of ours is RenderMan's front. RenderMan's
     normal is dP/du x dP/dv in (left-handed) camera space, flipped where the orientation is
@@ -252,10 +234,8 @@ class _Reader:
         self.stack = []          # (kind, ctm, attrs) for AttributeBegin, TransformBegin, WorldBegin, FrameBegin
         self.world = None        # the world's content while in WorldBegin/End
         self.frame_number = None
-        self.objects = {}        # ObjectBegin handle -> [(kind, data, ctm relative to ObjectBegin's, line)]
+        self.objects = {}        # ObjectBegin handle -> [(object, its transform relative to ObjectBegin's)]
         self.defining = None     # (handle, ctm at ObjectBegin, list) while in ObjectBegin/End
-        self.coordsys = {}
-        self.warned = set()
         self.pending_shadows = []   # MakeShadow requests since the last frame
         self._ours = None           # (CTM, its transform to our world): _to_ours
 
@@ -419,9 +399,8 @@ class _Reader:
         if self.world is not None:
             raise RibError(f"{where}: WorldBegin inside a world")
         self._push("World", where)
-        self.world = {"camera": self.ctm.copy(), "lights": [], "objects": [], "materials": {}, "where": where}
+        self.world = {"camera": self.ctm.copy(), "lights": [], "objects": []}
         self.ctm = np.eye(4)
-        self.coordsys = {"world": np.eye(4)}
 
     def r_WorldEnd(self, a, where, *_):
         self._pop("World", where)
@@ -505,15 +484,19 @@ class _Reader:
 
     def r_Rotate(self, a, where, *_):
         angle, *axis = _nums(a, where, 4)
-        self._concat(_rotation(angle, axis))
+        unit = _unit(axis)
+        if unit is None:
+            raise ValueError("the rotation axis must be non-zero")
+        m = np.eye(4)
+        m[:3, :3] = _rotation(angle, unit)   # the scene's transform: the same matrix as a JSON "rotate"
+        self._concat(m)
 
     def r_Scale(self, a, where, *_):
         self._concat(np.diag([*_nums(a, where, 3), 1.0]))
 
     def r_CoordinateSystem(self, a, where, *_):
         if len(a) != 1 or not isinstance(a[0], str):
-            raise RibError(f"{where}: CoordinateSystem: expected a name")
-        self.coordsys[a[0]] = self.ctm.copy()
+            raise RibError(f"{where}: CoordinateSystem: expected a name")   # named spaces serve CoordSysTransform, skipped
 
     # -- attributes ----------------------------------------------------------------------------
     def r_Color(self, a, where, *_):
@@ -615,7 +598,7 @@ class _Reader:
         while they stay as they are (the cache goes with the attributes)."""
         key = (self.attrs["surface"], self.attrs["color"])
         cached = self.attrs.get("_material")
-        if cached is not None and cached[0] == key:
+        if cached is not None and cached[0][0] is key[0] and cached[0][1] == key[1]:   # the same Surface request
             return cached[1]
         shader, p = self.attrs["surface"]
         color = list(self.attrs["color"])

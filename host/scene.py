@@ -914,10 +914,19 @@ class _SceneReader:
             raise _Invalid(where, "expected a file name, got an empty string")
         bpt_path = os.path.join(self.base_dir, name)
         try:
-            text = _read_text(bpt_path)
+            st = os.stat(bpt_path)
+            key = (os.path.abspath(bpt_path), st.st_mtime_ns, st.st_size)
+            if key not in _BPT_CACHE:   # a sequence's frames read the file once
+                patches = _parse_bpt(_read_text(bpt_path), bpt_path)  # its SceneErrors name the .bpt file
+                if len(_BPT_CACHE) >= 16:
+                    _BPT_CACHE.pop(next(iter(_BPT_CACHE)))
+                _BPT_CACHE[key] = patches
         except OSError as e:
             raise _Invalid(where, f"cannot read {bpt_path}: {_os_reason(e)}") from None
-        return _parse_bpt(text, bpt_path)  # its SceneErrors name the .bpt file
+        return _BPT_CACHE[key].copy()
+
+
+_BPT_CACHE: dict = {}   # (path, mtime, size) -> its patches, the last 16 files read
 
 
 def _default_lights(camera: Camera) -> tuple[Light, ...]:

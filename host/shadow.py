@@ -22,7 +22,7 @@ import OpenImageIO as oiio
 
 from .camera import make_view
 from .output import WriteError, write_atomic
-from .scene import Camera
+from .scene import Camera, Light
 
 SPOT_FLOATS = 32
 MAP_MARGIN = 1.05    # the map's half fov over the cone's: the cone's edge inside the map
@@ -63,7 +63,6 @@ def make_map(renderer, scene, light, options):
     n = light.shadow.resolution
     camera = light_camera(light)
     materials = tuple(dataclasses.replace(m, texture=None) for m in scene.materials)
-    from .scene import Light
     # One distant light, whose shading nothing reads: an unlit build trips Oclgrind's interpreter
     # (docs/architecture.md, Known limits in detail), and this pass is checked under it too.
     from_light = dataclasses.replace(scene, camera=camera, lights=(Light(kind="distant", to_light=(0.0, 0.0, 1.0)),),

@@ -219,4 +219,4 @@ def test_bench_rib_parse_reads_what_it_wrote():
     assert p.returncode == 0, p.stderr
     r = json.loads(p.stdout)["rib_parse"]
     assert r["patches"] == 64 and r["size"] == "32x32"
-    assert r["parse_ms_min"] > 0 and r["render_ms_min"] > 0 and r["ratio"] == r["parse_ms_min"] / r["render_ms_min"]
+    assert r["parse_ms_min"] > 0 and r["render_ms_min"] > 0 and r["bytes"] > 64 * 48 * 2

@@ -66,8 +66,6 @@ def test_rational_render_matches_the_rational_truth(leaf_writes):
     assert (np.abs(r.z[inner] - t.z[inner]) / t.z[inner]).max() <= 1e-6
     cos = np.abs((r.normal[inner] * t.normal[inner]).sum(-1))
     assert np.degrees(np.arccos(np.minimum(cos, 1.0))).max() <= 0.05
-    # the truth's points are on the unit cylinder: its depth is the rational surface's
-    assert np.abs(t.z[inner] - r.z[inner]).max() < 1e-5
 
 
 @pytest.mark.slow

@@ -12,7 +12,6 @@ from patchcl.rib import RibError, RibWarning, read_rib
 from conftest import ROOT
 
 SHARED_RIB = ROOT.parent / "shared" / "data" / "rib"
-OPTS = patchcl.RenderOptions(width=48, height=36)
 FLIP = np.diag([1.0, 1.0, -1.0, 1.0])
 
 PATCH = " ".join(f"{x} {y} {0.3 * ((x * y) % 2)}" for y in (-1, -0.3, 0.3, 1) for x in (-1, -0.3, 0.3, 1))
@@ -136,8 +135,8 @@ def test_requests_outside_the_subset_warn_once_each_with_their_line(tmp_path):
     with pytest.warns(RibWarning) as record:
         (frame,) = read_rib(tmp_path / "scene.rib")
     text = [str(w.message) for w in record]
-    assert any(":1: Hider" in t for t in text) and any(":3: Sphere" in t for t in text)
-    assert any(":4: Opacity" in t for t in text)
+    assert sum(":1: Hider" in t for t in text) == 1 and sum(":3: Sphere" in t for t in text) == 1
+    assert sum(":4: Opacity" in t for t in text) == 1 and len(text) == 3
     assert len(frame.scene.patches) == 0
 
 

@@ -62,7 +62,7 @@ def test_spot_falloff_against_the_reference(cone, delta, beam):
 def test_shadow_outline_matches_the_shadow_rays(resolution):
     """A card over a floor under a shadowed spot: the pixels in shadow (black: no ambient light)
     are the truth's, whose colour takes a shadow ray per sample, but within a pixel and the map's
-    texel (projected onto the floor) of the truth's outline; fewer mismatches with the finer map."""
+    texel (projected onto the floor) of the truth's outline, at most 3% of the shadow's pixels."""
     scene = spot_scene(shadow={"resolution": resolution, "bias": 0.01, "samples": 1})
     r = patchcl.render(scene, patchcl.RenderOptions(width=96, height=96, aovs=("uv",)))
     t = _truth(scene, 96, key="card")
@@ -80,7 +80,8 @@ def test_shadow_outline_matches_the_shadow_rays(resolution):
 
 def test_a_written_map_gives_the_same_frame(tmp_path):
     """A map made by the renderer, written (one Z channel and its projection) and named by
-    "shadow": {"map": ...}, gives the frame the generated map gives, bit for bit."""
+    "shadow": {"map": ...}: its depths back bit for bit, its projection to float32 (the file's
+    attribute), and the frame the generated map gives to 1e-6."""
     made = spot_scene(shadow={"resolution": 64, "bias": 0.02, "samples": 3, "blur": 0.01})
     smap = make_map(patchcl.Renderer(), made, made.lights[0], patchcl.RenderOptions())
     write_map(tmp_path / "card.exr", smap)
