@@ -19,6 +19,6 @@ setup(
     package_data={"patchcl.kernels": ["*.cl", "*.h"],
                   "patchcl.scenes": ["*.json", "*.bpt", "textures/*.png", "textures/*.md"]},
     install_requires=["numpy>=1.22", "pyopencl[pocl]>=2022.1", "OpenImageIO>=2.5", "fileseq>=1.15", "tqdm>=4.60"],
-    extras_require={"test": ["pytest>=7"]},
+    extras_require={"dist": ["dask[distributed]>=2023.1"], "test": ["pytest>=7", "dask[distributed]>=2023.1"]},
     entry_points={"console_scripts": ["patchcl = patchcl.cli:main"]},
 )

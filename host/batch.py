@@ -272,76 +272,106 @@ def _progress(total, quiet):
     return tqdm(total=total, unit="frame", file=sys.stderr, dynamic_ncols=True)
 
 
-def render_frames(jobs, options, *, overwrite=False, quiet=False, json_log=None, write=None, say=None):
-    """Render [(frame, scene getter, [(path, channels)])] in order on one Renderer, writing frame k
-    (write(path, result, channels)) on a writer thread while k + 1 renders; frames whose outputs all
-    exist are skipped unless overwrite. A frame that fails (its scene, the device, the disk) is
-    reported with its number and reason and the rest go on. Returns the summary dict (rendered,
-    skipped, failed [(frame, reason)], seconds, ms per rendered frame)."""
-    from . import render
-    say = say or (lambda m: print(m, file=sys.stderr))
-    log = open(json_log, "a", encoding="utf-8") if json_log else None
-    bar = _progress(len(jobs), quiet)
-    writer = Writer()
-    summary = {"rendered": 0, "skipped": 0, "failed": [], "frame_ms": []}
-    pending = {}   # frame -> (ms, paths, stats)
-    t_start = time.perf_counter()
+class Report:
+    """What a sequence says as it goes: a line (or the tqdm bar's step) per frame, the JSON log's
+    line, and the summary dict (rendered, skipped, failed [(frame, reason)], frame_ms, seconds)."""
 
-    def record(frame, status, paths, ms=None, stats=None, reason=None):
+    def __init__(self, total, quiet=False, json_log=None, say=None):
+        self.quiet, self.say = quiet, say or (lambda m: print(m, file=sys.stderr))
+        self.log = open(json_log, "a", encoding="utf-8") if json_log else None
+        self.bar = _progress(total, quiet)
+        self.summary = {"rendered": 0, "skipped": 0, "failed": [], "frame_ms": []}
+        self.t_start = time.perf_counter()
+
+    def rendered(self, frame, paths, ms, stats, worker=None):
+        self.summary["rendered"] += 1
+        self.summary["frame_ms"].append(ms)
+        self._record(frame, "rendered", paths, ms, stats, worker=worker)
+
+    def skipped(self, frame, paths):
+        self.summary["skipped"] += 1
+        self._record(frame, "skipped (exists)", paths)
+
+    def failed(self, frame, paths, error, worker=None):
+        reason = error if isinstance(error, str) else _reason(error)
+        self.summary["failed"].append((frame, reason))
+        self._record(frame, "FAILED", paths, reason=reason, worker=worker)
+
+    def _record(self, frame, status, paths, ms=None, stats=None, reason=None, worker=None):
         line = f"frame {frame}: {status}" + (f" {', '.join(paths)}" if paths else "") \
             + (f" ({ms:.0f} ms)" if ms is not None else "") + (f": {reason}" if reason else "")
-        if bar is not None:
-            bar.update(1)
-            bar.set_postfix_str(f"frame {frame} {status}" + (f" {ms:.0f} ms" if ms is not None else ""))
+        if self.bar is not None:
+            self.bar.update(1)
+            self.bar.set_postfix_str(f"frame {frame} {status}" + (f" {ms:.0f} ms" if ms is not None else ""))
             if status == "FAILED":
-                bar.write(f"patchcl: {line}", file=sys.stderr)
-        elif not quiet or status == "FAILED":
-            say(f"patchcl: {line}")
-        if log is not None:
+                self.bar.write(f"patchcl: {line}", file=sys.stderr)
+        elif not self.quiet or status == "FAILED":
+            self.say(f"patchcl: {line}")
+        if self.log is not None:
             entry = {"frame": frame, "files": paths, "status": status, "ms": ms, "reason": reason}
             if stats is not None:
                 entry["stats"] = {"total_ms": stats.total_ms, "leaves": stats.leaves, "width": stats.width,
                                   "height": stats.height, "samples": stats.samples}
-            log.write(json.dumps(entry) + "\n")
-            log.flush()
+            if worker is not None:
+                entry["worker"] = worker
+            self.log.write(json.dumps(entry) + "\n")
+            self.log.flush()
+
+    def close(self):
+        if self.bar is not None:
+            self.bar.close()
+        if self.log is not None:
+            self.log.close()
+        self.summary["seconds"] = time.perf_counter() - self.t_start
+        return self.summary
+
+
+def to_render(frame, outputs, overwrite, report):
+    """The frame's output paths, or None where they all exist and overwrite is off (reported skipped)."""
+    paths = [p for p, _ in outputs]
+    if not overwrite and all(os.path.exists(p) for p in paths):
+        report.skipped(frame, paths)
+        return None
+    return paths
+
+
+def render_frames(jobs, options, *, overwrite=False, quiet=False, json_log=None, write=None, say=None):
+    """Render [(frame, scene getter, [(path, how)])] in order on one Renderer, writing frame k
+    (write(path, result, how)) on a writer thread while k + 1 renders; frames whose outputs all
+    exist are skipped unless overwrite. A frame that fails (its scene, the device, the disk) is
+    reported with its number and reason and the rest go on. Returns the summary dict (rendered,
+    skipped, failed [(frame, reason)], seconds, frame_ms: ms per rendered frame)."""
+    from . import render
+    report = Report(len(jobs), quiet, json_log, say)
+    writer = Writer()
+    pending = {}   # frame -> (ms, paths, stats)
 
     def collect():
         for frame, error, _ in writer.results():
             ms, paths, stats = pending.pop(frame)
             if error is None:
-                summary["rendered"] += 1
-                summary["frame_ms"].append(ms)
-                record(frame, "rendered", paths, ms, stats)
+                report.rendered(frame, paths, ms, stats)
             else:
-                summary["failed"].append((frame, _reason(error)))
-                record(frame, "FAILED", paths, reason=_reason(error))
+                report.failed(frame, paths, error)
 
     try:
         for frame, get_scene, outputs in jobs:
             collect()
-            paths = [p for p, _ in outputs]
-            if not overwrite and all(os.path.exists(p) for p in paths):
-                summary["skipped"] += 1
-                record(frame, "skipped (exists)", paths)
+            paths = to_render(frame, outputs, overwrite, report)
+            if paths is None:
                 continue
             t0 = time.perf_counter()
             try:
                 result = render(get_scene(), options)
             except (ValueError, RuntimeError, OSError) as e:   # SceneError and BatchError among them
-                summary["failed"].append((frame, _reason(e)))
-                record(frame, "FAILED", paths, reason=_reason(e))
+                report.failed(frame, paths, e)
                 continue
-            ms = 1e3 * (time.perf_counter() - t0)
-            pending[frame] = (ms, paths, result.stats)
+            pending[frame] = (1e3 * (time.perf_counter() - t0), paths, result.stats)
             writer.submit(frame, lambda result=result, outputs=outputs: [write(p, result, c) for p, c in outputs])
     finally:
         writer.close()   # the frames rendered are written whole, also on an interrupt
         collect()
-        if bar is not None:
-            bar.close()
-        if log is not None:
-            log.close()
-    summary["seconds"] = time.perf_counter() - t_start
+        summary = report.close()
     return summary
 
 

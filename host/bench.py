@@ -124,6 +124,11 @@ def add_arguments(parser):
                              "batch loop (patchcl render --frames: one Renderer, PNG files written while the next "
                              "frame renders) and report frames per second and the time per frame against the "
                              "single-frame median of this run (default: 0, off)")
+    parser.add_argument("--workers", type=int, default=0, metavar="N",
+                        help="with --sequence: render the sequence again on an N-worker Dask LocalCluster "
+                             "(patchcl render --workers N; the workers write the PNGs) and report its frames per "
+                             "second, from the first frame sent (the cluster's start not counted, each worker's "
+                             "first build counted) (default: 0, off)")
     parser.add_argument("-q", "--quiet", action="store_true", help="no progress lines on stderr")
     add_flags(parser, "bench", prefix="render option: ")
     return parser
@@ -134,6 +139,8 @@ def run(args):
     import patchcl
     if args.runs < 1 or args.warmup < 0 or args.reference_size < 0:
         raise ValueError("bench: --runs must be >= 1, --warmup >= 0 and --reference-size >= 0")
+    if args.workers < 0 or (args.workers and not args.sequence):
+        raise ValueError("bench: --workers N (N >= 1) goes with --sequence FRAMES")
     scene = patchcl.load_scene(args.scene)
     base = from_args(args, "bench")
     if args.json_out:
@@ -455,7 +462,7 @@ def bench_sequence(args, base, report):
     (host/batch.py: render_frames, PNGs into a temporary folder): frames per second, and the time
     per frame against this run's single-frame median (setup amortised, writing overlapped)."""
     from .batch import Animation, render_frames
-    from . import write_image
+    from .output import write_output
     w, h = args.sizes[0]
     doc = json.loads(Path(args.scene).read_text(encoding="utf-8-sig"))
     doc["animation"] = {"turntable": {"frames": args.sequence}}
@@ -464,14 +471,25 @@ def bench_sequence(args, base, report):
     single = next((s["total_ms"]["median"] for d in report["devices"] for s in d.get("sizes", ())
                    if (s["width"], s["height"]) == (w, h)), None)
     with tempfile.TemporaryDirectory() as d:
-        jobs = [(f, (lambda f=f: anim.scene(f)), [(str(Path(d) / f"f.{f:04d}.png"), None)])
+        jobs = [(f, (lambda f=f: anim.scene(f)), [(str(Path(d) / f"f.{f:04d}.png"), (None, None))])
                 for f in range(1, args.sequence + 1)]
-        s = render_frames(jobs, opts, quiet=True, write=lambda p, r, c: write_image(p, r))
+        bare = render_frames(jobs, opts, quiet=True, write=lambda p, r, how: None)   # the loop alone, no files
+        s = render_frames(jobs, opts, quiet=True, write=lambda p, r, how: write_output(p, r, *how))
+        dask = None
+        if args.workers:
+            from .dist import Cluster, render_frames_dask
+            with Cluster(args.workers) as cluster:
+                q = render_frames_dask(jobs, opts, cluster, overwrite=True, quiet=True)
+            dask = {"workers": args.workers, "frames": q["rendered"], "failed": len(q["failed"]),
+                    "seconds": q["seconds"], "fps": q["rendered"] / q["seconds"]}
+            _say(args, f"sequence on {args.workers} Dask workers: {dask['fps']:.1f} frames/s")
     per = 1e3 * s["seconds"] / max(1, s["rendered"])
     _say(args, f"sequence of {s['rendered']} frames at {w}x{h}: {s['rendered'] / s['seconds']:.1f} frames/s")
     return {"frames": s["rendered"], "failed": len(s["failed"]), "size": f"{w}x{h}", "seconds": s["seconds"],
             "fps": s["rendered"] / s["seconds"], "ms_per_frame": per, "single_frame_ms_median": single,
-            "ratio": per / single if single else None}
+            "ratio": per / single if single else None, "dask": dask,
+            "no_files": {"fps": bare["rendered"] / bare["seconds"], "ms_per_frame": 1e3 * bare["seconds"] / max(1, bare["rendered"]),
+                         "ratio": 1e3 * bare["seconds"] / max(1, bare["rendered"]) / single if single else None}}
 
 
 def bench_rib_parse(scene, args, base):
@@ -750,7 +768,12 @@ def markdown(report):
         q = report["sequence"]
         L += ["", f"sequence: a {q['frames']}-frame turntable at {q['size']} through the batch loop (PNG files "
                   f"written while the next frame renders): {q['fps']:.2f} frames/s, {q['ms_per_frame']:.1f} ms a frame"
-              + (f", {q['ratio']:.2f}x the single-frame median of this run" if q["ratio"] else "")]
+              + (f", {q['ratio']:.2f}x the single-frame median of this run" if q["ratio"] else "")
+              + (f"; on {q['dask']['workers']} Dask workers (they write the PNGs): {q['dask']['fps']:.2f} frames/s"
+                 if q.get("dask") else "")
+              + (f"; the loop without files: {q['no_files']['fps']:.2f} frames/s, {q['no_files']['ms_per_frame']:.1f} ms "
+                 f"a frame" + (f", {q['no_files']['ratio']:.2f}x" if q['no_files']['ratio'] else "")
+                 if q.get("no_files") else "")]
     if "rib_parse" in report:
         r = report["rib_parse"]
         L += ["", f"RIB input: a file of {r['patches']} patches ({r['bytes'] / 2**20:.1f} MiB) read in "

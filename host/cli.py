@@ -51,7 +51,19 @@ def build_parser():
                    help="with --frames: render frames whose output already exists too (default: skip them)")
     r.add_argument("--json-log", metavar="FILE",
                    help="with --frames: append one JSON line per frame to FILE (frame, files, status, ms, reason, "
-                        "stats)")
+                        "stats, and with --workers/--scheduler the worker)")
+    r.add_argument("--workers", type=int, metavar="N",
+                   help="with --frames: render on N worker processes of a Dask LocalCluster on this machine, each "
+                        "holding one Renderer (pip install 'patchcl[dist]'); frames are identical to a run "
+                        "without it")
+    r.add_argument("--scheduler", metavar="ADDRESS",
+                   help="with --frames: render on the workers of a running Dask cluster (tcp://HOST:8786; start "
+                        "it with 'dask scheduler' and 'dask worker ADDRESS --nthreads 1 --resources opencl=1'); "
+                        "its workers must see the scene's files at the same paths")
+    r.add_argument("--write-on", choices=("workers", "client"), default="workers",
+                   help="with --workers/--scheduler: who writes each frame's files: the worker that rendered it "
+                        "(default; the output folder must be the same path on every worker: this machine or a "
+                        "shared filesystem), or this process, from the arrays the workers return")
     add_flags(r, "render")
     sub.add_parser("devices", help="list OpenCL platforms and devices",
                    description="List OpenCL platforms and devices with the P:D indices that --device "
@@ -130,8 +142,14 @@ def _render(args):
         raise ValueError(f"--verify-max-seconds: expected a number of seconds > 0, got {args.verify_max_seconds:g}")
     if args.output:
         check_output_path(args.output)
-    if not args.frames and (args.overwrite or args.json_log):
-        raise ValueError("--overwrite and --json-log go with --frames (a sequence)")
+    if not args.frames and (args.overwrite or args.json_log or args.workers is not None or args.scheduler):
+        raise ValueError("--overwrite, --json-log, --workers and --scheduler go with --frames (a sequence)")
+    if args.workers is not None and args.scheduler:
+        raise ValueError("--workers starts a cluster here and --scheduler uses a running one: give one of them")
+    if args.workers is not None and args.workers < 1:
+        raise ValueError(f"--workers {args.workers}: expected a number of worker processes >= 1")
+    if args.workers is not None or args.scheduler:   # workers read the scene's files by absolute path
+        args.scene = os.path.abspath(args.scene)
     jobs = _jobs(args)
     from .output import check_folder
     for _, _, outputs, _ in jobs:  # every output's format and folder, before the first render
@@ -152,9 +170,14 @@ def _render_sequence(args, jobs):
     """--frames: the frames in order on one Renderer (host/batch.py: render_frames); exit status 1
     if any failed."""
     from .batch import render_frames, summary_line
+    from .output import write_output
     if args.verify or args.stats:
         raise ValueError("--verify and --stats render one frame: leave --frames out")
     options = from_args(args, "render")
+    distributed = args.workers is not None or args.scheduler
+    if distributed and any(f is not None and f.make_shadows for _, _, _, f in jobs):
+        raise ValueError(f"{args.scene}: MakeShadow reads what an earlier frame wrote, so its frames render in "
+                         f"order here: leave --workers and --scheduler out")
 
     def scene_of(get_scene, frame):
         def get():
@@ -163,28 +186,21 @@ def _render_sequence(args, jobs):
             return get_scene()
         return get
 
-    def write(path, result, how):   # how: (channels, the RibFrame or None)
-        _write_output(path, result, how[0], how[1], options.aovs)
+    def write(path, result, how):   # how: (channels, the RIB frame's ours_from_rib or None)
+        write_output(path, result, *how, aovs=options.aovs)
         _state["written"] = path
 
-    summary = render_frames([(n, scene_of(g, f), [(p, (c, f)) for p, c in outs]) for n, g, outs, f in jobs],
-                            options, overwrite=args.overwrite, quiet=args.quiet, json_log=args.json_log, write=write)
+    frames = [(n, scene_of(g, f), [(p, (c, f and f.ours_from_rib)) for p, c in outs]) for n, g, outs, f in jobs]
+    settings = dict(overwrite=args.overwrite, quiet=args.quiet, json_log=args.json_log, write=write)
+    if distributed:
+        from .dist import Cluster, render_frames_dask
+        with Cluster(args.workers, args.scheduler) as cluster:
+            summary = render_frames_dask(frames, options, cluster, write_on=args.write_on, **settings)
+    else:
+        summary = render_frames(frames, options, **settings)
     if not args.quiet or summary["failed"]:
         print(summary_line(summary), file=sys.stderr)
     return 1 if summary["failed"] else 0
-
-
-def _write_output(path, result, channels, frame, aovs):
-    """One output of a render: an image (write_image, channels as a Display's mode), or where
-    channels is "shadow" the frame's depth as a shadow map in the RIB's world (host/shadow.py)."""
-    from . import write_image
-    if channels == "shadow":
-        from .shadow import ShadowMap, write_map
-        m = result.view.raster_from_world @ frame.ours_from_rib
-        m[:2] /= result.stats.samples   # from the sample raster to the pixels'
-        write_map(path, ShadowMap(z=result.z, raster_from_world=m))
-    else:
-        write_image(path, result, aovs=aovs, channels=channels)
 
 
 def _make_shadow(source, target, where):
@@ -199,7 +215,7 @@ def _make_shadow(source, target, where):
 def _render_one(args, scene, outputs, frame=None):
     from . import memory, render
     from .device import select_device
-    from .output import format_kind
+    from .output import format_kind, write_output
     from .render import check_frame, sampling
     kinds = ["float" if channels == "shadow" else format_kind(path) for path, channels in outputs]
     float_out = "float" in kinds
@@ -231,7 +247,7 @@ def _render_one(args, scene, outputs, frame=None):
                              f"smaller --width/--height or raise the limit")
     result = render(scene, options)
     for path, channels in outputs:
-        _write_output(path, result, channels, frame, written_aovs)
+        write_output(path, result, channels, frame and frame.ours_from_rib, aovs=written_aovs)
         _state["written"] = path
     if args.stats:
         print(result.stats.table())

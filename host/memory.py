@@ -22,9 +22,10 @@ UV_RESULT_BYTES = 48         # per pixel with aov uv: the (piece, u, v) -> (patc
 PATCH_BYTES = 2048           # per scene patch: float64 pieces, their projections and device records
 FIXED_BYTES = 64 * MIB       # kernels, small buffers, numpy temporaries
 TRUTH_BYTES = 400            # per pixel for --verify: the float64 truth's arrays and the comparison's
-# Copies of the float32 channels alive at once while an image is written (host/output.py): the
-# channels, OpenImageIO's copy and conversions, the encoded file held in memory before the disk.
-WRITE_COPIES = {"float": 2, "rgba8": 4, "rgb8": 5}
+# Bytes a pixel's channel keeps alive while an image is written (host/output.py): float32 twice (the
+# channels, OpenImageIO's copy); 8-bit three times (the codes, made 64 rows at a time, OpenImageIO's
+# copy and the encoded file held in memory before the disk).
+WRITE_BYTES = {"float": 8, "rgba8": 3, "rgb8": 3}
 
 
 class MemoryLimitError(ValueError):
@@ -83,7 +84,7 @@ def write_bytes(width, height, kind, n_aovs=0):
     """Host bytes of writing an image of this kind (output.FORMATS) on top of the render's arrays."""
     n = width * height
     channels = {"float": 5 + 3 * n_aovs, "rgba8": 4, "rgb8": 3}[kind]
-    return n * (4 * channels * WRITE_COPIES[kind] + (8 if kind == "float" and n_aovs else 0))
+    return n * (channels * WRITE_BYTES[kind] + (8 if kind == "float" and n_aovs else 0))
 
 
 def _read(path):

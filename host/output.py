@@ -3,10 +3,15 @@
 - .exr: float, linear. Channels R G B A Z, then patch u v (aov 'uv') and N.x N.y N.z (aov 'normal'):
   the order in which OpenImageIO reads them back (OpenEXR stores channels sorted by name and
   OpenImageIO lists unlayered channels before layers).
-- .png .tif .tiff: 8-bit sRGB-encoded RGBA. .jpg .jpeg: 8-bit sRGB-encoded RGB.
-Metadata, in every format: Software, and ImageDescription holding a JSON object (render_ms, device,
-scene, focal_px, near, camera_from_world); EXR also has them as typed attributes (patchcl:*) and
-worldToCamera (OpenEXR's row-vector convention). PNG, TIFF and JPEG drop typed attributes.
+- .png .tif .tiff: 8-bit sRGB-encoded RGBA with unassociated alpha: where a pixel is partly
+  covered, its colour is the surface's own (colour = alpha S + (1 - alpha) background, solved for
+  S), so that a viewer composites it over anything. .jpg .jpeg: 8-bit sRGB-encoded RGB, the colour
+  as rendered (over the background), as EXR's.
+Metadata, in every format: Software, and ImageDescription holding a JSON object (device, scene (its
+absolute path), focal_px, near, camera_from_world); EXR also has them as typed attributes
+(patchcl:*) and worldToCamera (OpenEXR's row-vector convention). PNG, TIFF and JPEG drop typed
+attributes. No time goes into a file (not even OpenEXR's capDate), so the same render gives the
+same file, byte for byte.
 
 Every file is encoded into memory first (a memfd on Linux: a full disk cannot truncate it, and
 libjpeg, which ends the process on a failed write, never writes to the disk), checked by reopening
@@ -14,6 +19,7 @@ it, copied to a temporary file beside the target (NAME.PID-N.partial), flushed t
 renamed over the target: the target holds either its old contents or the whole new image.
 """
 import errno
+import functools
 import itertools
 import json
 import os
@@ -41,6 +47,74 @@ def _srgb8(color):
     if out.has_error:
         raise RuntimeError(f"OpenImageIO colour conversion failed: {out.geterror()}")
     return np.clip(out.get_pixels(oiio.FLOAT), 0.0, 1.0)
+
+
+_ONE = int(np.float32(1.0).view(np.uint32))
+_BUCKET = 12   # a table entry per 4096 float32s (float32 bits >> 12): finer than any two 8-bit steps
+
+
+@functools.cache
+def _code_table(curve):
+    """OpenImageIO's 8-bit code of a float32 value as tables: curve "srgb" is _srgb8 and then
+    OpenImageIO's float -> uint8 conversion, "linear" the conversion alone. The code is a step
+    function of the value; its 255 steps are found by bisection on float32 bit patterns: lut[b] the
+    code at the start of bucket b (bits >> 12), step[b] the value inside the bucket where the code
+    goes up by one (NaN where none). OpenImageIO's own curve is not monotone within a few ulps of a
+    step, so there (3 values in a million) the table's code may be one off its."""
+    def code(bits):
+        x = bits.astype(np.uint32).view(np.float32)[None, :, None]
+        if curve == "srgb":
+            x = _srgb8(np.repeat(x, 3, axis=2))[..., :1]
+        return oiio.ImageBuf(np.ascontiguousarray(x, dtype=np.float32)).get_pixels(oiio.UINT8).ravel()
+
+    k = np.arange(1, 256)
+    lo, hi = np.zeros(255, np.int64), np.full(255, _ONE + 1, np.int64)
+    while (lo < hi).any():   # lo: the first bit pattern whose code reaches k
+        mid = (lo + hi) // 2
+        up = code(mid) >= k
+        hi, lo = np.where(up, mid, hi), np.where(up | (lo >= hi), lo, mid + 1)
+    starts = np.arange((_ONE >> _BUCKET) + 2, dtype=np.int64) << _BUCKET
+    lut = np.searchsorted(lo, starts, side="right").astype(np.uint8)
+    step = np.full(len(starts), np.nan, np.float32)   # no step: x >= NaN is false, also for x = inf
+    inside = lo[(lo & ((1 << _BUCKET) - 1)) != 0]
+    if len(np.unique(inside >> _BUCKET)) != len(inside) or lut[-1] != 255 or code(np.array([0]))[0] != 0:
+        raise RuntimeError(f"OpenImageIO's {curve} 8-bit codes are not a step function of 4096-float buckets")
+    step[inside >> _BUCKET] = inside.astype(np.uint32).view(np.float32)
+    return lut, step
+
+
+def _code8(values, curve):
+    """values (float) as the uint8 codes OpenImageIO writes (its colour conversion for "srgb"), by
+    _code_table: a table lookup instead of a conversion pass per image."""
+    lut, step = _code_table(curve)
+    x = np.fmax(np.asarray(values, dtype=np.float32), np.float32(0))   # NaN, -0 and below -> +0, as OpenImageIO
+    b = x.view(np.uint32) >> _BUCKET
+    return lut.take(b, mode="clip") + (x >= step.take(b, mode="clip"))
+
+
+_ROWS = 64   # image rows encoded at a time, so that the temporaries stay small
+
+
+def _pixels8(result, kind):
+    """The 8-bit pixels of a PNG or TIFF ("rgba8": RGBA with unassociated alpha, so a partly covered
+    pixel holds the surface's own colour S, from colour = alpha S + (1 - alpha) background) or of
+    a JPEG ("rgb8": the colour as rendered, over the background)."""
+    color, alpha = result.color, result.alpha
+    height, width = alpha.shape
+    rgba = kind == "rgba8"
+    out = np.empty((height, width, 4 if rgba else 3), np.uint8)
+    bg = np.asarray(result.background, np.float32)
+    for r in range(0, height, _ROWS):
+        c, a = color[r:r + _ROWS], alpha[r:r + _ROWS]
+        if rgba:
+            part = (a > 0) & (a < 1)
+            if part.any():
+                c = c.copy()
+                ap = a[part][:, None]
+                c[part] = (c[part] - (1 - ap) * bg) / ap
+            out[r:r + _ROWS, :, 3] = _code8(a, "linear")
+        out[r:r + _ROWS, :, :3] = _code8(c, "srgb")
+    return out
 
 
 def format_kind(path):
@@ -98,13 +172,10 @@ def write_image(path, result, aovs=None, channels=None):
             planes.append(result.normal)
             names += ["N.x", "N.y", "N.z"]
         pixels = np.concatenate(planes, axis=-1, dtype=np.float32)
+        del planes
     else:
-        planes = [_srgb8(result.color)]
-        if kind == "rgba8":
-            planes.append(result.alpha[..., None])
-        pixels = np.concatenate(planes, axis=-1, dtype=np.float32)
+        pixels = _pixels8(result, kind)
         names = ["R", "G", "B", "A"][: pixels.shape[-1]]
-    del planes
     if channels is not None:
         missing = [c for c in channels if c not in names]
         if missing:
@@ -112,9 +183,8 @@ def write_image(path, result, aovs=None, channels=None):
         keep = [k for k, c in enumerate(names) if c in channels]
         pixels, names = np.ascontiguousarray(pixels[..., keep]), [names[k] for k in keep]
 
-    buf = oiio.ImageBuf(pixels)
-    del pixels
-    spec = buf.specmod()
+    height, width, nchannels = pixels.shape
+    spec = oiio.ImageSpec(width, height, nchannels, oiio.FLOAT if kind == "float" else oiio.UINT8)
     spec.channelnames = tuple(names)
     if "A" in names:
         spec.alpha_channel = names.index("A")
@@ -126,22 +196,39 @@ def write_image(path, result, aovs=None, channels=None):
         spec.attribute("oiio:ColorSpace", "lin_rec709")
     else:
         spec.attribute("oiio:ColorSpace", "sRGB")
-        buf.set_write_format(oiio.UINT8)
+        if kind == "rgba8":
+            spec.attribute("oiio:UnassociatedAlpha", 1)   # the colour is _pixels8's: OpenImageIO must not divide it
+        spec.attribute("png:filter", 16)   # PNG_FILTER_SUB: as small as libpng's adaptive choice here, 1.5x faster
     fmt = _OIIO_FORMAT[ext]
 
     def encode(target):
-        if not buf.write(target, fileformat=fmt):
-            raise WriteError(f"{path}: cannot write: {buf.geterror() or oiio.geterror() or 'OpenImageIO failed'}")
+        out = oiio.ImageOutput.create(fmt)
+        if out is None or not out.open(target, spec) or not out.write_image(pixels) or not out.close():
+            error = (out.geterror() if out is not None else "") or oiio.geterror() or "OpenImageIO failed"
+            raise WriteError(f"{path}: cannot write: {error}")
         got = oiio.ImageInput.open(target)
         if got is None:
             raise WriteError(f"{path}: the written {fmt} file does not read back: {oiio.geterror()}")
         s = got.spec()
         got.close()
-        if (s.width, s.height, s.nchannels) != (buf.spec().width, buf.spec().height, len(names)):
+        if (s.width, s.height, s.nchannels) != (width, height, nchannels):
             raise WriteError(f"{path}: the written {fmt} file reads back as {s.width}x{s.height} with "
-                             f"{s.nchannels} channels, not {buf.spec().width}x{buf.spec().height} with {len(names)}")
+                             f"{s.nchannels} channels, not {width}x{height} with {nchannels}")
 
     write_atomic(path, encode=encode)
+
+
+def write_output(path, result, channels=None, ours_from_rib=None, aovs=None):
+    """One output of a render: an image (write_image; channels as a RIB Display's mode), or where
+    channels is "shadow" the frame's depth as a shadow map in the RIB's world, ours_from_rib the
+    frame's matrix from RIB world to ours (host/shadow.py)."""
+    if channels == "shadow":
+        from .shadow import ShadowMap, write_map
+        m = result.view.raster_from_world @ ours_from_rib
+        m[:2] /= result.stats.samples   # from the sample raster to the pixels'
+        write_map(path, ShadowMap(z=result.z, raster_from_world=m))
+    else:
+        write_image(path, result, aovs=aovs, channels=channels)
 
 
 def write_atomic(path, data=None, encode=None):
@@ -280,8 +367,8 @@ def _replace(tmp, target):
 def metadata(result):
     """The render's metadata as a dict (in every file's ImageDescription, as JSON)."""
     stats, view = result.stats, result.view
-    return {"render_ms": float(stats.total_ms), "device": stats.device,
-            "scene": str(result.scene_path) if result.scene_path else None,
+    return {"device": stats.device,
+            "scene": os.path.abspath(result.scene_path) if result.scene_path else None,
             "focal_px": float(view.focal_px), "near": float(view.near),
             "camera_from_world": [[float(x) for x in row] for row in view.camera_from_world]}
 
@@ -290,8 +377,8 @@ def _metadata(spec, result, kind):
     from . import __version__
     meta = metadata(result)
     spec.attribute("Software", f"patchcl {__version__}")
+    spec.attribute("DateTime", "")   # else OpenEXR's capDate, the second it was written: a file per render
     spec.attribute("ImageDescription", json.dumps({"patchcl": meta}, separators=(",", ":")))
-    spec.attribute("patchcl:render_ms", meta["render_ms"])
     spec.attribute("patchcl:device", meta["device"])
     if meta["scene"]:
         spec.attribute("patchcl:scene", meta["scene"])

@@ -140,6 +140,7 @@ class RenderResult:
     view: object                 # camera.View: the matrices used
     aovs: tuple = ()
     scene_path: str | None = None
+    background: tuple = (0.0, 0.0, 0.0)   # the colour where alpha is 0 (image.background, its exposure applied)
 
 
 _warned_two_pass = set()
@@ -493,12 +494,15 @@ class Renderer:
                 rect = pieces.rect[piece[hit]]
                 uv[hit] = rect[:, :2] + rect[:, 2:] * puv[hit][:, 1:].astype(np.float64)
         gain, gamma = scene.exposure
+        bg = np.asarray(scene.background, np.float32)
         if (gain, gamma) != (1.0, 1.0):   # RenderMan's Exposure, on the resolved colour (sign kept: filter lobes)
             c = images["color"]
             np.copyto(c, np.sign(c) * np.abs(np.float32(gain) * c) ** np.float32(1.0 / gamma))
+            bg = np.sign(bg) * np.abs(np.float32(gain) * bg) ** np.float32(1.0 / gamma)
         return RenderResult(color=images["color"], alpha=images["alpha"],
                             z=images["depth"], normal=images.get("normal"), patch=patch, uv=uv, stats=stats,
-                            view=view, aovs=options.aovs, scene_path=scene.path)
+                            view=view, aovs=options.aovs, scene_path=scene.path,
+                            background=tuple(float(x) for x in bg))
 
 
 _renderers = {}   # (thread, device spec) -> the Renderer render() uses there

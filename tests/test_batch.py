@@ -168,6 +168,35 @@ def test_a_killed_sequence_leaves_whole_files_and_resumes(tmp_path, how):
     assert p.returncode == 0 and f"{40 - len(finals)} rendered, {len(finals)} skipped" in p.stderr, p.stderr
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize("how", [signal.SIGINT, signal.SIGKILL])
+def test_good_files_being_overwritten_survive_a_kill(tmp_path, how):
+    """40 good frames at 48x48, then --overwrite at 64x64 killed midway: every file under a final
+    name is whole, either the old frame byte for byte or a whole new one, and some of each."""
+    size = ["--width", "48", "--height", "48"]
+    assert _run(TURNTABLE, "--frames", "1-40", "-o", "t.%04d.exr", "-q", *size, cwd=tmp_path).returncode == 0
+    old = {n: (tmp_path / n).read_bytes() for n in os.listdir(tmp_path)}
+    args = [sys.executable, "-m", "patchcl", "render", str(TURNTABLE), "--frames", "1-40", "-o", "t.%04d.exr",
+            "--overwrite", "--width", "64", "--height", "64"]
+    proc = subprocess.Popen(args, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 300
+    while time.time() < deadline and sum((tmp_path / n).read_bytes() != d for n, d in old.items()) < 3:
+        time.sleep(0.02)
+    proc.send_signal(how)
+    proc.communicate(timeout=120)
+    import OpenImageIO as oiio
+    finals = sorted(n for n in os.listdir(tmp_path) if n.endswith(".exr"))
+    assert finals == sorted(old)
+    new = 0
+    for n in finals:
+        data = (tmp_path / n).read_bytes()
+        if data != old[n]:
+            buf = oiio.ImageBuf(str(tmp_path / n))
+            assert buf.spec().width == 64 and not buf.has_error and buf.get_pixels().shape == (64, 64, 5), n
+            new += 1
+    assert 3 <= new < 40
+
+
 def test_frames_in_process_are_deterministic():
     a = Animation(json.loads(TURNTABLE.read_text()), str(TURNTABLE))
     opts = patchcl.RenderOptions(width=32, height=32)

@@ -149,6 +149,34 @@ def test_8bit_outputs_are_srgb_encoded(tmp_path):
         patchcl.write_image(tmp_path / "f.exr", r, aovs=("normal",))
 
 
+def test_8bit_codes_are_openimageios_conversion():
+    """output._code8 (a table lookup) against OpenImageIO's own colour conversion and float -> uint8
+    conversion of the same values, a million in [0, 1.2), the edge values and the float32
+    neighbours of every step: equal, but within 16 float32 ulps of a step, where OpenImageIO's
+    curve is not monotone (its float pow wiggles there), by at most one code."""
+    from patchcl.output import _code8, _code_table, _srgb8
+    rng = np.random.default_rng(7)
+    x = np.concatenate([rng.random(10 ** 6, dtype=np.float32) * 1.2, rng.random(10 ** 5, dtype=np.float32) * 1e-3,
+                        np.array([np.nan, np.inf, -np.inf, -1, -0.0, 0, 1e-38, 1, 2], np.float32)])
+
+    def oiio_codes(values, srgb):
+        v = np.repeat(values[None, :, None], 3, axis=2)
+        v = _srgb8(v) if srgb else v
+        return oiio.ImageBuf(np.ascontiguousarray(v, dtype=np.float32)).get_pixels(oiio.UINT8)[0, :, 0]
+
+    for curve in ("srgb", "linear"):
+        steps = _code_table(curve)[1]
+        steps = np.sort(steps[np.isfinite(steps)])
+        values = np.concatenate([x, steps, np.nextafter(steps, np.float32(0)), np.nextafter(steps, np.float32(2))])
+        diff = _code8(values, curve).astype(int) - oiio_codes(values, curve == "srgb")
+        bits, step_bits = values.view(np.int32).astype(np.int64), steps.view(np.int32).astype(np.int64)
+        k = np.clip(np.searchsorted(step_bits, bits), 1, len(step_bits) - 1)
+        ulps = np.minimum(np.abs(bits - step_bits[k - 1]), np.abs(bits - step_bits[k]))
+        off = diff != 0
+        assert np.abs(diff).max() <= 1 and (ulps[off] <= 16).all(), (curve, values[off & (ulps > 16)][:5])
+        assert off.sum() < 100, (curve, off.sum())
+
+
 def test_pyopencl_ctx_picks_the_device_and_bad_values_are_named(tmp_path):
     env = dict(os.environ, PYOPENCL_CTX="0:0")
     out = tmp_path / "x.png"
@@ -172,3 +200,35 @@ def test_a_closed_pipe_ends_quietly(tmp_path):
     os.close(write)
     assert p.returncode == 141 and "error" not in p.stderr and "Traceback" not in p.stderr, p.stderr
     assert out.exists()
+
+
+@pytest.mark.parametrize("background", [(0, 0, 0), (0.2, 0.5, 0.1)])
+def test_8bit_rgba_files_hold_the_surface_colour_with_unassociated_alpha(tmp_path, background):
+    """An ambient-lit square (one colour S everywhere on it) at 4x4 samples: its edge pixels'
+    PNG and TIFF colour, read as stored, is sRGB(S) (within 2 codes where alpha >= 0.1, since the
+    coverage divides it), and alpha is the coverage; composited over the background they give
+    the render's colour; JPEG holds the render's colour itself."""
+    from conftest import scene_dict
+    d = scene_dict([flat_patch([(-1.03, -0.71, -3), (1.2, -0.9, -3), (-0.8, 1.13, -3), (0.97, 1.0, -3)])],
+                   width=40, height=32, lights=[{"type": "ambient", "intensity": 1.0}],
+                   material={"color": [0.6, 0.3, 0.9], "ka": 1, "kd": 0, "ks": 0})
+    d["image"].update(background=list(background), samples=4)
+    r = patchcl.render(patchcl.scene_from_dict(d))
+    part = (r.alpha >= 0.1) & (r.alpha < 0.99)
+    assert part.sum() > 20
+    enc = lambda c: np.where(c <= 0.0031308, 12.92 * c, 1.055 * np.clip(c, 0, 1) ** (1 / 2.4) - 0.055)
+    dec = lambda e: np.where(e <= 0.04045, e / 12.92, ((e + 0.055) / 1.055) ** 2.4)
+    config = oiio.ImageSpec()
+    config.attribute("oiio:UnassociatedAlpha", 1)
+    for ext in (".png", ".tif"):
+        patchcl.write_image(tmp_path / f"s{ext}", r)
+        f = oiio.ImageInput.open(str(tmp_path / f"s{ext}"), config)
+        px = f.read_image(oiio.FLOAT)
+        f.close()
+        assert np.abs(px[part][:, :3] - enc(np.array([0.6, 0.3, 0.9]))).max() <= 2 / 255, ext
+        np.testing.assert_allclose(px[..., 3], r.alpha, atol=0.5 / 255 + 1e-6)
+        over = dec(px[..., :3]) * px[..., 3:] + (1 - px[..., 3:]) * np.asarray(background)
+        assert np.abs(enc(over) - enc(r.color)).max() <= 2 / 255, ext
+    patchcl.write_image(tmp_path / "s.jpg", r)
+    jpg = oiio.ImageBuf(str(tmp_path / "s.jpg")).get_pixels(oiio.FLOAT)
+    assert np.abs(jpg - enc(np.clip(r.color, 0, 1))).mean() <= 0.02

@@ -87,7 +87,7 @@ def test_a_writer_made_to_fail_keeps_the_old_file(tmp_path, monkeypatch, stage):
             raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
         monkeypatch.setattr(output, "_copy", failing_copy)
     else:
-        monkeypatch.setattr(oiio.ImageBuf, "write", lambda self, *a, **k: False)
+        monkeypatch.setattr(oiio.ImageOutput, "write_image", lambda self, *a, **k: False)
     with pytest.raises(output.WriteError, match=r"t\.png: cannot write"):
         patchcl.write_image(target, _small_result())
     assert target.read_bytes() == OLD and leftovers(tmp_path) == []
@@ -179,8 +179,8 @@ def _limited(limit_bytes):
 
 
 def test_a_frame_that_cannot_fit_is_refused_before_it_is_allocated(tmp_path):
-    probe = ("import resource, sys\nfrom patchcl import cli\nrc = cli.main(sys.argv[1:])\n"
-             "print('maxrss_kib', resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, file=sys.stderr)\n"
+    probe = ("import sys\nfrom patchcl import cli\nrc = cli.main(sys.argv[1:])\n"   # VmHWM: this process's own peak
+             "print('maxrss_kib', open('/proc/self/status').read().split('VmHWM:')[1].split()[0], file=sys.stderr)\n"
              "sys.exit(rc)")
     p = run(sys.executable, "-c", probe, "render", TEAPOT, "--width", "20000", "--height", "20000",
             "-o", tmp_path / "w.png", preexec_fn=_limited(6 * 2**30), timeout=120)
@@ -189,7 +189,7 @@ def test_a_frame_that_cannot_fit_is_refused_before_it_is_allocated(tmp_path):
     assert len(lines) == 1 and f"width, height (options): a 20000x20000 render to {tmp_path / 'w.png'} needs about" in lines[0]
     assert "address-space limit (ulimit -v: 6.00 GiB" in lines[0]
     maxrss = int(p.stderr.split("maxrss_kib")[1].split()[0]) * 1024
-    assert maxrss < 2**30          # nothing of the 30 GB was allocated
+    assert maxrss < 2**30          # nothing of the 12.7 GiB was allocated
     assert not (tmp_path / "w.png").exists()
 
 
@@ -200,7 +200,7 @@ def test_the_same_limit_lets_a_frame_that_fits_render(tmp_path):
 
 
 _PEAK = textwrap.dedent("""
-    import json, resource, sys
+    import json, sys
     import patchcl
     from patchcl import memory, output
     from patchcl.device import SORT_TILE, select_device
@@ -209,11 +209,13 @@ _PEAK = textwrap.dedent("""
     size, path, aovs = int(sys.argv[1]), sys.argv[2], tuple(a for a in sys.argv[3].split(",") if a)
     scene = patchcl.load_scene(sys.argv[4])
     patchcl.write_image(path, patchcl.render(scene, patchcl.RenderOptions(width=32, height=32, aovs=aovs)))
-    rss = lambda: int(open("/proc/self/status").read().split("VmRSS:")[1].split()[0]) * 1024
-    base = rss()
+    status = lambda key: int(open("/proc/self/status").read().split(key + ":")[1].split()[0]) * 1024
+    with open("/proc/self/clear_refs", "w") as f:   # the peak (VmHWM) from here; ru_maxrss would keep
+        f.write("5")                                # the parent's RSS at the fork
+    base = status("VmRSS")
     options = patchcl.RenderOptions(width=size, height=size, aovs=aovs)
     patchcl.write_image(path, patchcl.render(scene, options))
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+    peak = status("VmHWM")
     dev = select_device(None)
     kind = output.FORMATS[path[path.rindex("."):]]
     est = (memory.render_bytes(size, size, len(scene.patches), aovs, worklist_bytes(options, dev),
@@ -393,7 +395,7 @@ def test_exr_channels_and_every_format_metadata_are_as_documented(tmp_path):
         spec = oiio.ImageInput.open(str(tmp_path / f"m{ext}")).spec()
         assert spec.get_string_attribute("Software") == f"patchcl {patchcl.__version__}", ext
         meta = json.loads(spec.get_string_attribute("ImageDescription"))["patchcl"]
-        assert meta["render_ms"] == r.stats.total_ms and meta["device"] == r.stats.device, ext
+        assert meta["device"] == r.stats.device and "render_ms" not in meta, ext
         np.testing.assert_array_equal(meta["camera_from_world"], r.view.camera_from_world)
         assert meta["focal_px"] == r.view.focal_px and meta["near"] == r.view.near
 
