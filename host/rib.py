@@ -46,11 +46,14 @@ FILTERS = {"box": "box", "triangle": "triangle", "gaussian": "gaussian", "catmul
            "sinc": "lanczos"}
 SURFACES = ("constant", "matte", "plastic", "paintedplastic", "metal")
 _SPACE = r'(?:\s+|#[^\n]*)*'   # whitespace and comments, taken with the token after them
-_TOKEN = re.compile(_SPACE + r'(?:"((?:[^"\\]|\\.)*)"|\[([^\]\["#]*)\]|(\[)|(\])'
-                    r'|([-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?)(?![A-Za-z_0-9.])|([A-Za-z_][A-Za-z0-9_]*))')
-_TRAILING = re.compile(_SPACE + r'$')
-_NOT_NUMBER_CHAR = re.compile(r'[^0-9eE+\-.\s]')
 _NUMBER = r'[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?'
+_NUMBER_START = frozenset("0123456789+-.")
+_NUMBER_BYTES = b"0123456789eE+-. "
+_BLANKS = bytes.maketrans(b"\t\n\r\f\v", b"     ")
+# (the space before, a token, else the one character that begins no token): a string, an array of
+# numbers only, "[", "]", a number (not followed by a name's character), a name
+_SCAN = re.compile('(' + _SPACE + r')(?:("(?:[^"\\]|\\.)*"|\[[^\]\["#]*\]|\[|\]|' + _NUMBER
+                   + r'(?![A-Za-z_0-9.])|[A-Za-z_][A-Za-z0-9_]*)|(\S))')
 
 
 class RibError(SceneError):
@@ -99,62 +102,62 @@ def tokens(text, path):
     """(kind, value, line) for each token: 'req' a request name, 'str', 'num', 'arr' (an array of
     numbers only, its values), '[' and ']' (an array holding strings)."""
     out, pos, starts, bodies = [], 0, [], []
-    match = _TOKEN.match
-    while True:
-        m = match(text, pos)
-        if m is None:
-            break
-        pos = m.end()
-        k = m.lastindex
-        starts.append(m.start(k))
-        v = m.group(k)
-        if k == 2:   # an array without strings: its numbers converted with every other's, below
-            out.append(("arr", len(bodies), 0))
-            bodies.append((v, m.start(k)))
-        elif k == 1:
+    for space, tok, junk in _SCAN.findall(text):   # one C pass over the text; every character is in a match
+        pos += len(space)
+        if junk:
+            raise RibError(f"{path}:{text.count(chr(10), 0, pos) + 1}: unexpected {junk!r}")
+        starts.append(pos)
+        c = tok[0]
+        if c == '"':
+            v = tok[1:-1]
             if "\\" in v:
                 v = re.sub(r"\\(.)", lambda e: {"n": "\n", "t": "\t"}.get(e.group(1), e.group(1)), v)
-            out.append(("str", v, 0))
-        elif k == 5:
-            out.append(("num", float(v), 0))
-        elif k == 6:
-            out.append(("req", v, 0))
+            out.append(("str", v))
+        elif c == "[":
+            if len(tok) > 1:   # an array without strings: its numbers converted with every other's, below
+                out.append(("arr", len(bodies)))
+                bodies.append((tok[1:-1], pos + 1))
+            else:
+                out.append(("[", None))
+        elif c == "]":
+            out.append(("]", None))
+        elif c in _NUMBER_START:
+            out.append(("num", float(tok)))
         else:
-            out.append(("[" if k == 3 else "]", None, 0))
-    if pos < len(text) and not _TRAILING.match(text, pos):
-        pos = re.compile(_SPACE).match(text, pos).end()
-        raise RibError(f"{path}:{text.count(chr(10), 0, pos) + 1}: unexpected {text[pos]!r}")
+            out.append(("req", tok))
+        pos += len(tok)
     arrays = _arrays(bodies, text, path)
-    out = [(kind, arrays[value], 0) if kind == "arr" else t for t in out for kind, value, _ in (t,)]
     newlines = np.flatnonzero(np.frombuffer(text.encode("utf-8", "surrogatepass"), np.uint8) == 10) if text.isascii() \
         else np.array([i for i, c in enumerate(text) if c == "\n"], dtype=np.int64)
-    lines = np.searchsorted(newlines, np.asarray(starts, dtype=np.int64)) + 1
-    return [(kind, value, int(line)) for (kind, value, _), line in zip(out, lines.tolist())]
+    lines = (np.searchsorted(newlines, np.asarray(starts, dtype=np.int64)) + 1).tolist()
+    return [(kind, arrays[value] if kind == "arr" else value, line) for (kind, value), line in zip(out, lines)]
 
 
 def _arrays(bodies, text, path):
     """The numbers of each numbers-only array body [(text, offset)], parsed together (one C pass:
-    numpy's text reader), each a float64 array; a body that is not all numbers is an error naming
-    its line."""
+    numpy's text reader, 1.7x numpy.fromstring's speed, the bodies on one line with a NaN between
+    them), each a float64 array; a body that is not all numbers is an error naming its line."""
     if not bodies:
         return []
-    counts = np.array([len(b.split()) for b, _ in bodies])
-    joined = " ".join(b for b, _ in bodies)
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", UserWarning)   # numpy's note on an empty text
-            one_line = joined.replace("\n", " ").replace("\r", " ")   # one row of loadtxt, 1.7x fromstring's speed
-            flat = np.loadtxt(io.StringIO(one_line), dtype=np.float64, ndmin=1, comments=None)
-    except ValueError:   # text that is not a number
-        flat = np.zeros(0)
-    # every word a number: only number characters, and as many numbers read as words
-    if len(flat) != counts.sum() or _NOT_NUMBER_CHAR.search(joined):
+    raw = " nan ".join(b for b, _ in bodies).encode("ascii", "replace").translate(_BLANKS)
+    flat = None
+    if not raw.replace(b" nan ", b" ").translate(None, _NUMBER_BYTES):   # number characters and blanks only
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", UserWarning)   # numpy's note on an empty text
+                flat = np.loadtxt(io.StringIO(raw.decode("ascii")), dtype=np.float64, ndmin=1, comments=None)
+        except ValueError:   # a word of number characters that is not a number
+            flat = None
+    if flat is not None and np.isnan(flat).sum() != len(bodies) - 1:   # a "nan" of the file's own
+        flat = None
+    if flat is None:
         for b, at in bodies:   # the first body that is not all numbers
             bad = next((x for x in b.split() if not re.fullmatch(_NUMBER, x)), None)
             if bad is not None:
                 raise RibError(f"{path}:{text.count(chr(10), 0, at + b.find(bad)) + 1}: {bad!r} is not a number")
         raise RibError(f"{path}: an array's numbers do not read")
-    return np.split(flat, np.cumsum(counts)[:-1])
+    cut = np.flatnonzero(np.isnan(flat)).tolist()
+    return [flat[a + 1:b] for a, b in zip([-1] + cut, cut + [len(flat)])]
 
 
 def requests(toks, path):
