@@ -227,8 +227,8 @@ def load_animation(path):
 
 
 class Writer:
-    """A thread writing finished frames (write(path, job)) while the next renders; errors come back
-    with the frame that had them (results())."""
+    """A thread writing finished frames (submit(key, fn)) while the next renders; errors come back
+    with the key of the frame that had them (results())."""
 
     def __init__(self):
         self.jobs = queue.Queue(maxsize=2)
@@ -241,16 +241,16 @@ class Writer:
             job = self.jobs.get()
             if job is None:
                 return
-            frame, fn = job
+            key, fn = job
             t0 = time.perf_counter()
             try:
                 fn()
-                self.done.put((frame, None, time.perf_counter() - t0))
+                self.done.put((key, None, time.perf_counter() - t0))
             except BaseException as e:  # noqa: BLE001 - reported with its frame
-                self.done.put((frame, e, time.perf_counter() - t0))
+                self.done.put((key, e, time.perf_counter() - t0))
 
-    def submit(self, frame, fn):
-        self.jobs.put((frame, fn))
+    def submit(self, key, fn):
+        self.jobs.put((key, fn))
 
     def results(self):
         while True:
@@ -344,18 +344,18 @@ def render_frames(jobs, options, *, overwrite=False, quiet=False, json_log=None,
     from . import render
     report = Report(len(jobs), quiet, json_log, say)
     writer = Writer()
-    pending = {}   # frame -> (ms, paths, stats)
+    pending = {}   # job index -> (frame, ms, paths, stats)
 
     def collect():
-        for frame, error, _ in writer.results():
-            ms, paths, stats = pending.pop(frame)
+        for k, error, _ in writer.results():
+            frame, ms, paths, stats = pending.pop(k)
             if error is None:
                 report.rendered(frame, paths, ms, stats)
             else:
                 report.failed(frame, paths, error)
 
     try:
-        for frame, get_scene, outputs in jobs:
+        for k, (frame, get_scene, outputs) in enumerate(jobs):
             collect()
             paths = to_render(frame, outputs, overwrite, report)
             if paths is None:
@@ -366,8 +366,8 @@ def render_frames(jobs, options, *, overwrite=False, quiet=False, json_log=None,
             except (ValueError, RuntimeError, OSError) as e:   # SceneError and BatchError among them
                 report.failed(frame, paths, e)
                 continue
-            pending[frame] = (1e3 * (time.perf_counter() - t0), paths, result.stats)
-            writer.submit(frame, lambda result=result, outputs=outputs: [write(p, result, c) for p, c in outputs])
+            pending[k] = (frame, 1e3 * (time.perf_counter() - t0), paths, result.stats)
+            writer.submit(k, lambda result=result, outputs=outputs: [write(p, result, c) for p, c in outputs])
     finally:
         writer.close()   # the frames rendered are written whole, also on an interrupt
         collect()

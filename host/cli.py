@@ -59,11 +59,12 @@ def build_parser():
     r.add_argument("--scheduler", metavar="ADDRESS",
                    help="with --frames: render on the workers of a running Dask cluster (tcp://HOST:8786; start "
                         "it with 'dask scheduler' and 'dask worker ADDRESS --nthreads 1 --resources opencl=1'); "
-                        "its workers must see the scene's files at the same paths")
-    r.add_argument("--write-on", choices=("workers", "client"), default="workers",
+                        "the scene's patches go to the workers, its textures and shadow maps they read at the "
+                        "same paths")
+    r.add_argument("--write-on", choices=("workers", "client"),
                    help="with --workers/--scheduler: who writes each frame's files: the worker that rendered it "
-                        "(default; the output folder must be the same path on every worker: this machine or a "
-                        "shared filesystem), or this process, from the arrays the workers return")
+                        "(the default; the output folder must be the same path on every worker: this machine or "
+                        "a shared filesystem), or this process, from the arrays the workers return")
     add_flags(r, "render")
     sub.add_parser("devices", help="list OpenCL platforms and devices",
                    description="List OpenCL platforms and devices with the P:D indices that --device "
@@ -146,8 +147,8 @@ def _render(args):
         raise ValueError("--overwrite, --json-log, --workers and --scheduler go with --frames (a sequence)")
     if args.workers is not None and args.scheduler:
         raise ValueError("--workers starts a cluster here and --scheduler uses a running one: give one of them")
-    if args.workers is not None and args.workers < 1:
-        raise ValueError(f"--workers {args.workers}: expected a number of worker processes >= 1")
+    if args.write_on and args.workers is None and not args.scheduler:
+        raise ValueError("--write-on goes with --workers or --scheduler (without them this process writes)")
     if args.workers is not None or args.scheduler:   # workers read the scene's files by absolute path
         args.scene = os.path.abspath(args.scene)
     jobs = _jobs(args)
@@ -175,9 +176,11 @@ def _render_sequence(args, jobs):
         raise ValueError("--verify and --stats render one frame: leave --frames out")
     options = from_args(args, "render")
     distributed = args.workers is not None or args.scheduler
-    if distributed and any(f is not None and f.make_shadows for _, _, _, f in jobs):
-        raise ValueError(f"{args.scene}: MakeShadow reads what an earlier frame wrote, so its frames render in "
-                         f"order here: leave --workers and --scheduler out")
+    if distributed and any(f is not None and (f.make_shadows or any(c == "shadow" for _, c in outs))
+                           for _, _, outs, f in jobs):
+        raise ValueError(f"{args.scene}: a frame writes a depth map (a \"zfile\" or \"shadow\" Display, MakeShadow) "
+                         f"that later frames read, so its frames render in order here: leave --workers and "
+                         f"--scheduler out")
 
     def scene_of(get_scene, frame):
         def get():
@@ -195,7 +198,8 @@ def _render_sequence(args, jobs):
     if distributed:
         from .dist import Cluster, render_frames_dask
         with Cluster(args.workers, args.scheduler) as cluster:
-            summary = render_frames_dask(frames, options, cluster, write_on=args.write_on, **settings)
+            summary = render_frames_dask(frames, options, cluster, write_on=args.write_on or "workers",
+                                         done=lambda paths: _state.update(written=paths[-1]), **settings)
     else:
         summary = render_frames(frames, options, **settings)
     if not args.quiet or summary["failed"]:

@@ -18,7 +18,9 @@ A lost worker's frames are rendered again elsewhere (the scheduler reschedules t
 distributed.scheduler.allowed-failures times); frames are deterministic, so a frame is the same
 whichever worker rendered it. The log is in the order frames finish.
 """
+import logging
 import os
+import signal
 import time
 import uuid
 import warnings
@@ -61,18 +63,23 @@ class Cluster:
         else:
             if not workers >= 1:
                 raise BatchError(f"--workers {workers}: expected a number of worker processes >= 1")
-            threads = max(1, (os.cpu_count() or 1) // workers)   # PoCL's threads shared out, not oversubscribed
+            cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+            threads = max(1, cores // workers)   # PoCL's threads shared out, not oversubscribed
             self._environ = dict(os.environ)   # Dask's nannies set OMP_NUM_THREADS and more here for their workers
             try:
                 self.cluster = distributed.LocalCluster(
                     n_workers=workers, threads_per_worker=1, processes=True, resources={RESOURCE: 1},
-                    dashboard_address=None, env={"POCL_MAX_PTHREAD_COUNT": str(threads)})
+                    dashboard_address=None, env={"POCL_MAX_PTHREAD_COUNT": str(threads)}, preload=[__name__])
             except (RuntimeError, OSError) as e:   # a worker process that cannot start (e.g. no __main__ file)
                 raise BatchError(f"--workers {workers}: the local Dask cluster did not start ({e}; a script must "
                                  f"call it under if __name__ == '__main__')") from None
             finally:
                 self._restore_environ()
-            self.client = distributed.Client(self.cluster, set_as_default=False)
+            try:
+                self.client = distributed.Client(self.cluster, set_as_default=False)
+            except BaseException:
+                self.cluster.close()
+                raise
         try:
             self.info = self.client.run(worker_info)
         except Exception as e:  # noqa: BLE001 - a worker without patchcl, reported as such
@@ -88,20 +95,33 @@ class Cluster:
         self.resources = {RESOURCE: 1} if all(RESOURCE in w.get("resources", {}) for w in infos) else None
 
     def close(self):
-        self.client.close()
-        if self.cluster is not None:
-            self.cluster.close()
-            self._restore_environ()
+        try:
+            self.client.close()
+        finally:
+            if self.cluster is not None:
+                try:
+                    self.cluster.close()
+                finally:
+                    self._restore_environ()
 
     def _restore_environ(self):
-        os.environ.clear()
-        os.environ.update(self._environ)
+        """Undo what Dask's nannies set in this process's environment (they set it again at a restart)."""
+        for key in set(os.environ) - set(self._environ):
+            del os.environ[key]
+        os.environ.update({k: v for k, v in self._environ.items() if os.environ.get(k) != v})
 
     def __enter__(self):
         return self
 
     def __exit__(self, *exc):
         self.close()
+
+
+def dask_setup(worker):
+    """Dask's preload hook, in each LocalCluster worker as it starts: a terminal's Ctrl-C reaches the
+    workers too, and is the client's to act on (it closes the cluster), not a traceback in each."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    logging.getLogger("distributed.worker.state_machine").setLevel(logging.ERROR)   # "cancelled" after it
 
 
 def worker_info():
@@ -134,24 +154,29 @@ def render_task(frame, scene, options, outputs, write_on):
 
 
 def render_frames_dask(jobs, options, cluster, *, write_on="workers", overwrite=False, quiet=False,
-                       json_log=None, write=None, say=None):
+                       json_log=None, write=None, say=None, done=None):
     """render_frames (host/batch.py) on the cluster's workers: the same jobs [(frame, scene getter,
-    [(path, (channels, ours_from_rib))])], skipping and reporting, the same summary."""
+    [(path, (channels, ours_from_rib))])], skipping and reporting, the same summary. write(path,
+    result, how) writes on the client (default: output.write_output); done(paths), if given, is
+    called for each frame whose files are written."""
     if write_on not in WRITE_ON:
         raise BatchError(f"--write-on {write_on!r}: expected workers or client")
+    if write is None:
+        from .output import write_output
+        write = lambda path, result, how: write_output(path, result, *how, aovs=options.aovs)   # noqa: E731
     distributed = _distributed()
     client = cluster.client
     report = Report(len(jobs), quiet, json_log, say)
     writer = Writer() if write_on == "client" else None
     run = uuid.uuid4().hex[:8]
     flying = {}      # future key -> (frame, paths, outputs, future)
-    written = {}     # frame -> (paths, ms, stats, worker) of frames on the client's writer
-    todo = iter(jobs)
-    done = distributed.as_completed(loop=client.loop)
+    written = {}     # job index -> (frame, paths, ms, stats, worker) of frames on the client's writer
+    todo = iter(enumerate(jobs))
+    finished = distributed.as_completed(loop=client.loop)
     width = IN_FLIGHT * max(1, len(client.scheduler_info()["workers"]))
 
     def submit_next():
-        for frame, get_scene, outputs in todo:
+        for k, (frame, get_scene, outputs) in todo:
             paths = to_render(frame, outputs, overwrite, report)
             if paths is None:
                 continue
@@ -161,18 +186,23 @@ def render_frames_dask(jobs, options, cluster, *, write_on="workers", overwrite=
                 report.failed(frame, paths, e)
                 continue
             far = [(os.path.abspath(p), channels, m) for p, (channels, m) in outputs]
-            future = client.submit(render_task, frame, scene, options, far, write_on, key=f"patchcl-{run}-{frame}",
+            future = client.submit(render_task, frame, scene, options, far, write_on, key=f"patchcl-{run}-{k}",
                                    pure=False, resources=cluster.resources)
-            flying[future.key] = (frame, paths, outputs, future)
-            done.add(future)
+            flying[future.key] = (k, frame, paths, outputs, future)
+            finished.add(future)
             return True
         return False
 
+    def rendered(frame, paths, ms, stats, worker):
+        report.rendered(frame, paths, ms, stats, worker)
+        if done is not None:
+            done(paths)
+
     def collect():
-        for frame, error, _ in writer.results() if writer else ():
-            paths, ms, stats, worker = written.pop(frame)
+        for k, error, _ in writer.results() if writer else ():
+            frame, paths, ms, stats, worker = written.pop(k)
             if error is None:
-                report.rendered(frame, paths, ms, stats, worker)
+                rendered(frame, paths, ms, stats, worker)
             else:
                 report.failed(frame, paths, error, worker)
 
@@ -180,8 +210,8 @@ def render_frames_dask(jobs, options, cluster, *, write_on="workers", overwrite=
         for _ in range(width):
             if not submit_next():
                 break
-        for future in done:
-            frame, paths, outputs, _ = flying.pop(future.key)
+        for future in finished:
+            k, frame, paths, outputs, _ = flying.pop(future.key)
             try:
                 out = future.result()
             except Exception as e:  # noqa: BLE001 - KilledWorker and the like: the frame's failure
@@ -189,10 +219,10 @@ def render_frames_dask(jobs, options, cluster, *, write_on="workers", overwrite=
             if out["reason"] is not None:
                 report.failed(frame, paths, out["reason"], out["worker"])
             elif writer is None:
-                report.rendered(frame, paths, out["ms"], out["stats"], out["worker"])
+                rendered(frame, paths, out["ms"], out["stats"], out["worker"])
             else:
-                written[frame] = (paths, out["ms"], out["stats"], out["worker"])
-                writer.submit(frame, lambda r=out["result"], outputs=outputs: [write(p, r, how) for p, how in outputs])
+                written[k] = (frame, paths, out["ms"], out["stats"], out["worker"])
+                writer.submit(k, lambda r=out["result"], outputs=outputs: [write(p, r, how) for p, how in outputs])
             collect()
             submit_next()
     finally:

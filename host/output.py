@@ -95,10 +95,10 @@ def _code8(values, curve):
 _ROWS = 64   # image rows encoded at a time, so that the temporaries stay small
 
 
-def _pixels8(result, kind):
-    """The 8-bit pixels of a PNG or TIFF ("rgba8": RGBA with unassociated alpha, so a partly covered
-    pixel holds the surface's own colour S, from colour = alpha S + (1 - alpha) background) or of
-    a JPEG ("rgb8": the colour as rendered, over the background)."""
+def _pixels8(result, kind, straight):
+    """The 8-bit pixels of a PNG or TIFF ("rgba8": RGBA) or of a JPEG ("rgb8": RGB). straight: the
+    colour for unassociated alpha, a partly covered pixel's being the surface's own S, from
+    colour = alpha S + (1 - alpha) background; else the colour as rendered, over the background."""
     color, alpha = result.color, result.alpha
     height, width = alpha.shape
     rgba = kind == "rgba8"
@@ -106,12 +106,12 @@ def _pixels8(result, kind):
     bg = np.asarray(result.background, np.float32)
     for r in range(0, height, _ROWS):
         c, a = color[r:r + _ROWS], alpha[r:r + _ROWS]
+        part = (a > 0) & (a < 1)
+        if straight and part.any():
+            c = c.copy()
+            ap = a[part][:, None]
+            c[part] = (c[part] - (1 - ap) * bg) / ap
         if rgba:
-            part = (a > 0) & (a < 1)
-            if part.any():
-                c = c.copy()
-                ap = a[part][:, None]
-                c[part] = (c[part] - (1 - ap) * bg) / ap
             out[r:r + _ROWS, :, 3] = _code8(a, "linear")
         out[r:r + _ROWS, :, :3] = _code8(c, "srgb")
     return out
@@ -173,8 +173,8 @@ def write_image(path, result, aovs=None, channels=None):
             names += ["N.x", "N.y", "N.z"]
         pixels = np.concatenate(planes, axis=-1, dtype=np.float32)
         del planes
-    else:
-        pixels = _pixels8(result, kind)
+    else:   # with alpha written, unassociated (the surface's colour); without, the colour as rendered
+        pixels = _pixels8(result, kind, straight=kind == "rgba8" and (channels is None or "A" in channels))
         names = ["R", "G", "B", "A"][: pixels.shape[-1]]
     if channels is not None:
         missing = [c for c in channels if c not in names]
@@ -196,14 +196,20 @@ def write_image(path, result, aovs=None, channels=None):
         spec.attribute("oiio:ColorSpace", "lin_rec709")
     else:
         spec.attribute("oiio:ColorSpace", "sRGB")
-        if kind == "rgba8":
+        if "A" in names:
             spec.attribute("oiio:UnassociatedAlpha", 1)   # the colour is _pixels8's: OpenImageIO must not divide it
-        spec.attribute("png:filter", 16)   # PNG_FILTER_SUB: as small as libpng's adaptive choice here, 1.5x faster
+        if ext == ".png":
+            spec.attribute("png:filter", 16)   # PNG_FILTER_SUB: as small as libpng's adaptive choice here, 1.5x faster
     fmt = _OIIO_FORMAT[ext]
 
     def encode(target):
         out = oiio.ImageOutput.create(fmt)
-        if out is None or not out.open(target, spec) or not out.write_image(pixels) or not out.close():
+        ok = out is not None and out.open(target, spec)
+        try:
+            ok = ok and out.write_image(pixels)
+        finally:
+            ok = out is not None and out.close() and ok
+        if not ok:
             error = (out.geterror() if out is not None else "") or oiio.geterror() or "OpenImageIO failed"
             raise WriteError(f"{path}: cannot write: {error}")
         got = oiio.ImageInput.open(target)

@@ -50,10 +50,10 @@ _NUMBER = r'[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?'
 _NUMBER_START = frozenset("0123456789+-.")
 _NUMBER_BYTES = b"0123456789eE+-. "
 _BLANKS = bytes.maketrans(b"\t\n\r\f\v", b"     ")
-# (the space before, a token, else the one character that begins no token): a string, an array of
-# numbers only, "[", "]", a number (not followed by a name's character), a name
+# (the space before, a token, else the one character that begins no token, else the end): a string,
+# an array of numbers only, "[", "]", a number (not followed by a name's character), a name
 _SCAN = re.compile('(' + _SPACE + r')(?:("(?:[^"\\]|\\.)*"|\[[^\]\["#]*\]|\[|\]|' + _NUMBER
-                   + r'(?![A-Za-z_0-9.])|[A-Za-z_][A-Za-z0-9_]*)|(\S))')
+                   + r'(?![A-Za-z_0-9.])|[A-Za-z_][A-Za-z0-9_]*)|(\S)|\Z)')   # \Z: the space at the end
 
 
 class RibError(SceneError):
@@ -104,6 +104,8 @@ def tokens(text, path):
     out, pos, starts, bodies = [], 0, [], []
     for space, tok, junk in _SCAN.findall(text):   # one C pass over the text; every character is in a match
         pos += len(space)
+        if not tok and not junk:   # the end (a comment there taken whole, not read as tokens)
+            continue
         if junk:
             raise RibError(f"{path}:{text.count(chr(10), 0, pos) + 1}: unexpected {junk!r}")
         starts.append(pos)
@@ -151,10 +153,10 @@ def _arrays(bodies, text, path):
     if flat is not None and np.isnan(flat).sum() != len(bodies) - 1:   # a "nan" of the file's own
         flat = None
     if flat is None:
-        for b, at in bodies:   # the first body that is not all numbers
-            bad = next((x for x in b.split() if not re.fullmatch(_NUMBER, x)), None)
+        for b, at in bodies:   # the first body that is not all numbers (words split at ASCII blanks)
+            bad = next((w for w in re.finditer(r"[^ \t\n\r\f\v]+", b) if not re.fullmatch(_NUMBER, w.group())), None)
             if bad is not None:
-                raise RibError(f"{path}:{text.count(chr(10), 0, at + b.find(bad)) + 1}: {bad!r} is not a number")
+                raise RibError(f"{path}:{text.count(chr(10), 0, at + bad.start()) + 1}: {bad.group()!r} is not a number")
         raise RibError(f"{path}: an array's numbers do not read")
     cut = np.flatnonzero(np.isnan(flat)).tolist()
     return [flat[a + 1:b] for a, b in zip([-1] + cut, cut + [len(flat)])]

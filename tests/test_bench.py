@@ -224,16 +224,14 @@ def test_bench_rib_parse_reads_what_it_wrote():
 
 def test_bench_sequence_renders_every_frame_here_and_on_workers():
     """--sequence with --workers: the turntable's frames through the local loop (with and without
-    files) and a LocalCluster, all rendered, none failed; the ratio is this run's time a frame
-    over its single-frame median."""
+    files) and a LocalCluster, all rendered and none failed; --workers alone is refused."""
     pytest.importorskip("distributed")
     p = run("patchcl", "bench", "--sizes", "32", "--runs", "2", "--warmup", "0", "--no-latency", "--json",
             "--sequence", "4", "--workers", "1", "-q")
     assert p.returncode == 0, p.stderr
     rep = json.loads(p.stdout)
     q = rep["sequence"]
-    single = rep["devices"][0]["sizes"][0]["total_ms"]["median"]
     assert q["frames"] == 4 and q["failed"] == 0 and q["dask"]["frames"] == 4 and q["dask"]["failed"] == 0
-    assert q["ratio"] == pytest.approx(q["ms_per_frame"] / single) and q["no_files"]["fps"] > 0
+    assert q["single_frame_ms_median"] == rep["devices"][0]["sizes"][0]["total_ms"]["median"]
     p = run("patchcl", "bench", "--workers", "2")
     assert p.returncode == 2 and "goes with --sequence" in p.stderr

@@ -231,4 +231,24 @@ def test_8bit_rgba_files_hold_the_surface_colour_with_unassociated_alpha(tmp_pat
         assert np.abs(enc(over) - enc(r.color)).max() <= 2 / 255, ext
     patchcl.write_image(tmp_path / "s.jpg", r)
     jpg = oiio.ImageBuf(str(tmp_path / "s.jpg")).get_pixels(oiio.FLOAT)
-    assert np.abs(jpg - enc(np.clip(r.color, 0, 1))).mean() <= 0.02
+    off = lambda c: np.abs(jpg[part] - enc(np.clip(c, 0, 1))[part]).mean()   # lossy: nearer the render than S
+    assert off(r.color) < off(np.broadcast_to(np.array([0.6, 0.3, 0.9], np.float32), r.color.shape)) / 2
+
+
+def test_an_8bit_file_without_alpha_holds_the_colour_as_rendered(tmp_path):
+    """A PNG of R G B only (a RIB Display "rgb") has nothing to composite with: it holds the colour
+    as rendered (over the background), as JPEG does, not the unassociated surface colour."""
+    from conftest import scene_dict
+    d = scene_dict([flat_patch([(-1.03, -0.71, -3), (1.2, -0.9, -3), (-0.8, 1.13, -3), (0.97, 1.0, -3)])],
+                   width=40, height=32, lights=[{"type": "ambient", "intensity": 1.0}],
+                   material={"color": [0.6, 0.3, 0.9], "ka": 1, "kd": 0, "ks": 0})
+    d["image"].update(background=[0.2, 0.5, 0.1], samples=4)
+    r = patchcl.render(patchcl.scene_from_dict(d))
+    part = (r.alpha >= 0.1) & (r.alpha < 0.99)
+    enc = lambda c: np.where(c <= 0.0031308, 12.92 * c, 1.055 * np.clip(c, 0, 1) ** (1 / 2.4) - 0.055)
+    patchcl.write_image(tmp_path / "rgb.png", r, channels=("R", "G", "B"))
+    f = oiio.ImageInput.open(str(tmp_path / "rgb.png"))
+    assert f.spec().nchannels == 3
+    px = f.read_image(oiio.FLOAT)
+    f.close()
+    assert part.sum() > 20 and np.abs(px - enc(np.clip(r.color, 0, 1))).max() <= 1 / 255

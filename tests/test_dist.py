@@ -17,7 +17,6 @@ from patchcl import dist  # noqa: E402
 from patchcl.batch import BatchError, load_animation  # noqa: E402
 from patchcl.cli import main  # noqa: E402
 from patchcl.options import RenderOptions  # noqa: E402
-from patchcl.output import write_output  # noqa: E402
 from conftest import ROOT  # noqa: E402
 
 TURNTABLE = ROOT / "scenes" / "turntable.json"
@@ -75,34 +74,39 @@ def test_a_failing_frame_is_reported_and_the_rest_arrive(tmp_path, capsys):
     assert "FAILED" in err and "fov_y" in err and "failed" in err and 1 <= len(good) < 6, err
 
 
-def _kill_test(tmp_path, write_on):
+@pytest.mark.slow
+@pytest.mark.parametrize("write_on", ["workers", "client"])
+def test_a_worker_killed_mid_run_loses_no_frame(tmp_path, write_on):
+    """At the first frame back while a worker has frames in its hands, the one with the most is
+    SIGKILLed: its frames are rendered again (by the other or by its restarted self), every
+    frame arrives, and the files are the in-process loop's, byte for byte."""
     anim = load_animation(str(TURNTABLE))
-    opts = RenderOptions(width=96, height=72)
-    jobs = [(f, (lambda f=f: anim.scene(f)), [(str(tmp_path / f"t.{f:04d}.exr"), (None, None))]) for f in range(1, 11)]
+    opts = RenderOptions(width=160, height=120)
+    out = tmp_path / "dask"
+    out.mkdir()
+    jobs = [(f, (lambda f=f: anim.scene(f)), [(str(out / f"t.{f:04d}.exr"), (None, None))]) for f in range(1, 17)]
     killed = []
     with dist.Cluster(2) as cluster:
         pids = cluster.client.run(os.getpid)
 
-        def say(line):   # at the first frame back, the other frames are in flight on both workers
+        def say(line):
             if not killed and "rendered" in line:
-                victim = sorted(pids)[0]
-                os.kill(pids[victim], signal.SIGKILL)
-                killed.append(victim)
+                held = cluster.client.processing()
+                victim = max(pids, key=lambda w: len(held.get(w, ())))
+                if held.get(victim):   # else at the next frame back
+                    killed.append((victim, len(held[victim])))
+                    os.kill(pids[victim], signal.SIGKILL)
 
         summary = dist.render_frames_dask(jobs, opts, cluster, write_on=write_on, say=say,
-                                          write=lambda p, r, how: write_output(p, r, *how))
-    return summary, killed
-
-
-@pytest.mark.slow
-def test_a_worker_killed_mid_run_loses_no_frame(tmp_path):
-    summary, killed = _kill_test(tmp_path, "workers")
-    assert killed and summary["rendered"] == 10 and not summary["failed"], summary
+                                          json_log=str(tmp_path / "log.jsonl"))
+    assert killed, "no frame was ever in a worker's hands when one came back"
+    assert summary["rendered"] == 16 and not summary["failed"], summary
+    assert len((tmp_path / "log.jsonl").read_text().splitlines()) == 16
     local = tmp_path / "local"
     local.mkdir()
-    assert main(["render", str(TURNTABLE), "--frames", "1-10", "-o", str(local / "t.%04d.exr"), "-q",
-                 "--width", "96", "--height", "72"]) == 0
-    assert _files(tmp_path) == _files(local)
+    assert main(["render", str(TURNTABLE), "--frames", "1-16", "-o", str(local / "t.%04d.exr"), "-q",
+                 "--width", "160", "--height", "120"]) == 0
+    assert _files(out) == _files(local)
 
 
 def test_refusals_say_what_to_do(tmp_path, monkeypatch, capsys):
@@ -111,6 +115,7 @@ def test_refusals_say_what_to_do(tmp_path, monkeypatch, capsys):
         (["--workers", "2"], "go with --frames"),
         (["--frames", "1-2", "--workers", "2", "--scheduler", "tcp://127.0.0.1:1"], "give one of them"),
         (["--frames", "1-2", "--workers", "0"], ">= 1"),
+        (["--frames", "1-2", "--write-on", "client"], "--write-on goes with --workers or --scheduler"),
     ]
     for extra, message in cases:
         assert main(["render", str(TURNTABLE), "-o", out, *extra]) == 2
@@ -118,7 +123,7 @@ def test_refusals_say_what_to_do(tmp_path, monkeypatch, capsys):
     from test_rib import SHADOW_RIB   # frame 2 reads the map frame 1 writes
     (tmp_path / "shadow.rib").write_text(SHADOW_RIB)
     assert main(["render", str(tmp_path / "shadow.rib"), "--frames", "1-2", "--workers", "2"]) == 2
-    assert "MakeShadow reads what an earlier frame wrote" in capsys.readouterr().err
+    assert "a frame writes a depth map" in capsys.readouterr().err
     monkeypatch.setitem(sys.modules, "distributed", None)   # Dask not installed
     assert main(["render", str(TURNTABLE), "--frames", "1-2", "-o", out, "--workers", "2"]) == 2
     assert "pip install 'patchcl[dist]'" in capsys.readouterr().err
@@ -160,3 +165,22 @@ def test_the_readme_two_terminal_cluster(tmp_path, in_process):
             p.terminate()
         for p in procs:
             p.wait(timeout=30)
+
+
+def test_ctrl_c_on_workers_stops_cleanly_and_a_rerun_resumes(tmp_path):
+    """SIGINT to the whole process group (a terminal's Ctrl-C reaches the workers too): one line,
+    status 130, no traceback from any process, no temporary file; a rerun renders the rest."""
+    args = [sys.executable, "-m", "patchcl", "render", str(TURNTABLE), "--frames", "1-300", "-o", "t.%04d.png",
+            "--workers", "2", "-q", *SIZE]
+    proc = subprocess.Popen(args, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and len([n for n in os.listdir(tmp_path) if n.endswith(".png")]) < 5:
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130 and "Traceback" not in err and "patchcl: interrupted" in err, err
+    done = [n for n in os.listdir(tmp_path) if n.endswith(".png")]
+    assert 5 <= len(done) < 300 and not [n for n in os.listdir(tmp_path) if "partial" in n]
+    p = subprocess.run([a for a in args if a != "-q"], cwd=tmp_path, capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0 and f"{300 - len(done)} rendered, {len(done)} skipped" in p.stderr, p.stderr[-2000:]

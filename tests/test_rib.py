@@ -122,12 +122,22 @@ def test_rib_gives_the_equivalent_json_scenes_image_bit_for_bit(rib_dir):
     ("WorldBegin\nColor [1 1]\nWorldEnd\n", "scene.rib:2: expected 3 numbers, got 2"),
     ("Format 10 10 1\n", "no WorldBegin/WorldEnd"),
     ("WorldBegin\n\"P\"\nWorldEnd\n", "scene.rib:1: WorldBegin takes no arguments, got 1"),
+    ("WorldBegin\nTranslate [1\n 2e] 3\nWorldEnd\n", "scene.rib:3: '2e' is not a number"),
+    ("WorldBegin\nColor [1\n 0.5\xa00.2]\nWorldEnd\n", "scene.rib:3: '0.5\\xa00.2' is not a number"),
+    ("WorldBegin\n1abc\nWorldEnd\n", "scene.rib:2: unexpected '1'"),
 ])
 def test_malformed_rib_is_an_error_naming_file_and_line(tmp_path, text, message):
     (tmp_path / "scene.rib").write_text(text)
     with pytest.raises(RibError) as e:
         read_rib(tmp_path / "scene.rib")
     assert message in str(e.value)
+
+
+def test_a_file_ending_in_a_comment_without_a_newline_reads(tmp_path):
+    """The comment at the end is taken whole (it was once read back into as a request)."""
+    (tmp_path / "scene.rib").write_text("Format 8 8 1\nWorldBegin\nWorldEnd\n# the end")
+    (frame,) = read_rib(tmp_path / "scene.rib")
+    assert (frame.scene.width, frame.scene.height) == (8, 8)
 
 
 def test_requests_outside_the_subset_warn_once_each_with_their_line(tmp_path):
