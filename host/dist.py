@@ -169,7 +169,7 @@ def render_frames_dask(jobs, options, cluster, *, write_on="workers", overwrite=
     report = Report(len(jobs), quiet, json_log, say)
     writer = Writer() if write_on == "client" else None
     run = uuid.uuid4().hex[:8]
-    flying = {}      # future key -> (frame, paths, outputs, future)
+    flying = {}      # future key -> (job index, frame, paths, outputs, future)
     written = {}     # job index -> (frame, paths, ms, stats, worker) of frames on the client's writer
     todo = iter(enumerate(jobs))
     finished = distributed.as_completed(loop=client.loop)
