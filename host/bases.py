@@ -86,7 +86,7 @@ def mesh_patches(points, basis_u="bezier", basis_v="bezier", periodic=(False, Fa
     homogeneous too); basis_u, basis_v: (M, step) pairs (basis_matrix) or names."""
     pts = np.asarray(points, dtype=np.float64)
     if pts.ndim != 3 or pts.shape[2] not in (3, 4):   # 4: homogeneous (w x, w y, w z, w), rational
-        raise BasisError(f"a mesh is nu x nv points of 3 numbers, got shape {list(pts.shape)}")
+        raise BasisError(f"a mesh is nu x nv points of 3 numbers (4: homogeneous), got shape {list(pts.shape)}")
     nu, nv = pts.shape[:2]
     bilinear = patch_type == "bilinear"
     (Mu, su), (Mv, sv) = (basis_matrix(b) if isinstance(b, str) else b for b in (basis_u, basis_v))

@@ -27,7 +27,7 @@ import time
 
 import numpy as np
 
-from .scene import _rotation, load_scene, scene_from_dict
+from .scene import DEFAULT_UP, _rotation, read_document, scene_from_dict
 
 INTERPOLATIONS = ("linear", "catmull-rom")
 
@@ -118,12 +118,16 @@ class Animation:
             extra = set(t) - {"frames", "axis", "first"}
             if extra:
                 raise BatchError(f"{path}: animation.turntable.{sorted(extra)[0]}: unknown key (frames, axis, first)")
-            axis = t.get("axis", doc.get("camera", {}).get("up", [0, 1, 0]))
+            axis = self._axis(doc.get("camera", {}))
             if not (isinstance(axis, list) and len(axis) == 3 and all(isinstance(x, (int, float)) for x in axis)
                     and any(axis)):
                 raise BatchError(f"{path}: animation.turntable.axis: expected a non-zero vector [x, y, z]")
             if not isinstance(t.get("first", 1), (int, float)):
                 raise BatchError(f"{path}: animation.turntable.first: expected a frame number")
+
+    def _axis(self, camera):
+        """The turntable's axis: its own, else the camera's up (the scene's default up if none)."""
+        return self.turntable.get("axis", camera.get("up", list(DEFAULT_UP)))
 
     def _keys(self, keys):
         """[(frame, {path in the document: value})], by frame; a key's paths name the document's."""
@@ -201,7 +205,7 @@ class Animation:
         if self.turntable is not None:
             cam = doc["camera"]
             eye, at = np.asarray(cam["eye"], float), np.asarray(cam["look_at"], float)
-            axis = np.asarray(self.turntable.get("axis", cam.get("up", [0, 1, 0])), float)
+            axis = np.asarray(self._axis(cam), float)
             n = np.linalg.norm(axis)
             if not n > 0:
                 raise BatchError(f"{self.path}: animation.turntable.axis: must be a non-zero vector")
@@ -216,9 +220,8 @@ class Animation:
 def load_animation(path):
     """A JSON scene file as an Animation (a scene without "animation" is one still frame)."""
     label = os.fsdecode(path)
-    load_scene(label)   # the file's own errors first, named as always
-    with open(label, encoding="utf-8-sig") as f:
-        doc = json.load(f)
+    doc = read_document(label)
+    scene_from_dict(doc, path=label, base_dir=os.path.dirname(label))   # the file's own errors first, as always
     return Animation(doc, label)
 
 

@@ -484,12 +484,13 @@ def bench_sequence(args, base, report):
                     "seconds": q["seconds"], "fps": q["rendered"] / q["seconds"]}
             _say(args, f"sequence on {args.workers} Dask workers: {dask['fps']:.1f} frames/s")
     per = 1e3 * s["seconds"] / max(1, s["rendered"])
+    bare_per = 1e3 * bare["seconds"] / max(1, bare["rendered"])
     _say(args, f"sequence of {s['rendered']} frames at {w}x{h}: {s['rendered'] / s['seconds']:.1f} frames/s")
     return {"frames": s["rendered"], "failed": len(s["failed"]), "size": f"{w}x{h}", "seconds": s["seconds"],
             "fps": s["rendered"] / s["seconds"], "ms_per_frame": per, "single_frame_ms_median": single,
             "ratio": per / single if single else None, "dask": dask,
-            "no_files": {"fps": bare["rendered"] / bare["seconds"], "ms_per_frame": 1e3 * bare["seconds"] / max(1, bare["rendered"]),
-                         "ratio": 1e3 * bare["seconds"] / max(1, bare["rendered"]) / single if single else None}}
+            "no_files": {"fps": bare["rendered"] / bare["seconds"], "ms_per_frame": bare_per,
+                         "ratio": bare_per / single if single else None}}
 
 
 def bench_rib_parse(scene, args, base):

@@ -95,9 +95,6 @@ def _devices():
     return 0
 
 
-RIB_CHANNELS = {"rgb": ("R", "G", "B"), "rgba": ("R", "G", "B", "A"), "z": ("Z",), "rgbz": ("R", "G", "B", "Z"),
-                "rgbaz": ("R", "G", "B", "A", "Z")}
-
 
 def _jobs(args):
     """[(frame number, scene getter, [(output path, channels or None)], RibFrame or None)]: one for a
@@ -113,7 +110,7 @@ def _jobs(args):
             return [(None, lambda: scene, [(args.output, None)], None)]
         anim = load_animation(args.scene)
         return [(f, lambda f=f: anim.scene(f), [(output_name(args.output, f), None)], None) for f in wanted]
-    from .rib import read_rib
+    from .rib import RIB_CHANNELS, read_rib
     frames = read_rib(args.scene)
     if wanted is not None:
         missing = sorted(set(wanted) - {f.number for f in frames})
@@ -161,8 +158,7 @@ def _render(args):
     if args.frames:
         return _render_sequence(args, jobs)
     for _, get_scene, outputs, frame in jobs:
-        for source, target, where in (frame.make_shadows if frame else ()):
-            _make_shadow(source, target, where)
+        _make_shadows(frame)
         _render_one(args, get_scene(), outputs, frame)
     return 0
 
@@ -184,8 +180,7 @@ def _render_sequence(args, jobs):
 
     def scene_of(get_scene, frame):
         def get():
-            for source, target, where in (frame.make_shadows if frame else ()):
-                _make_shadow(source, target, where)
+            _make_shadows(frame)
             return get_scene()
         return get
 
@@ -207,13 +202,15 @@ def _render_sequence(args, jobs):
     return 1 if summary["failed"] else 0
 
 
-def _make_shadow(source, target, where):
-    """RIB MakeShadow: the depth map a "zfile" Display wrote is the shadow map; copied to its name."""
+def _make_shadows(frame):
+    """RIB MakeShadow, before the frame (a RibFrame or None) that follows it: each depth map a "zfile"
+    Display wrote becomes the shadow map, copied to its name."""
     from .shadow import read_map, write_map
-    if not os.path.isfile(source):
-        raise ValueError(f"{where}: MakeShadow: no depth file {source} (a \"zfile\" Display of an earlier frame "
-                         f"writes it)")
-    write_map(target, read_map(source))
+    for source, target, where in (frame.make_shadows if frame else ()):
+        if not os.path.isfile(source):
+            raise ValueError(f"{where}: MakeShadow: no depth file {source} (a \"zfile\" Display of an earlier frame "
+                             f"writes it)")
+        write_map(target, read_map(source))
 
 
 def _render_one(args, scene, outputs, frame=None):

@@ -33,7 +33,7 @@ class Frame:
     shading: dict
     outputs: dict
     area: dict
-    cull: dict   # {"piece_cull": buffer} where CULL (kernels/write_leaves.cl), else empty
+    cull: dict   # the pieces' per-piece arguments where compiled in: piece_cull (CULL), piece_w (RATIONAL)
 
 
 def output_planes(renderer, defines, w, h, samples=None):

@@ -34,7 +34,7 @@ from .frame import (Frame, FrameClear, PlanePool, Resolve, area_buffers, area_fi
                     host_unified, output_planes, read_outputs)
 from .layout import check_layout
 from .records import HIT_RECORD
-from .scene import FLOAT32_MAX
+from .scene import FLOAT32_MAX, exposed
 from .shade import shade, shading_args
 from .shadow import shadow_maps
 from .subdivide import RenderError, Subdivision, collect_counts, combine
@@ -370,11 +370,12 @@ class Renderer:
                                   f"--aa samples (the depth of a leaf's centre, and area averaging's order, "
                                   f"are not rational)")
             whole = (pieces.rect[:, 2:] == 1.0).all(1)
-            rational = (scene.patch_weights[pieces.patch] != 1.0).any((1, 2))
+            pw = scene.patch_weights[pieces.patch]
+            rational = (pw != 1.0).any((1, 2))
             if (rational & ~whole).any():
                 raise RenderError(f"{fov_key}: {scene.camera.fov_y:g} degrees magnifies a rational patch beyond "
                                   f"float32 (the host would split it, which it does for polynomial patches only)")
-            piece_w = scene.patch_weights[pieces.patch].reshape(-1, 16)
+            piece_w = pw.reshape(-1, 16)
         try:
             xyw = pieces.xyw
             if piece_w is not None:
@@ -493,12 +494,9 @@ class Renderer:
             if hit.any():
                 rect = pieces.rect[piece[hit]]
                 uv[hit] = rect[:, :2] + rect[:, 2:] * puv[hit][:, 1:].astype(np.float64)
-        gain, gamma = scene.exposure
-        bg = np.asarray(scene.background, np.float32)
-        if (gain, gamma) != (1.0, 1.0):   # RenderMan's Exposure, on the resolved colour (sign kept: filter lobes)
-            c = images["color"]
-            np.copyto(c, np.sign(c) * np.abs(np.float32(gain) * c) ** np.float32(1.0 / gamma))
-            bg = np.sign(bg) * np.abs(np.float32(gain) * bg) ** np.float32(1.0 / gamma)
+        if scene.exposure != (1.0, 1.0):   # RenderMan's Exposure, on the resolved colour
+            np.copyto(images["color"], exposed(images["color"], scene.exposure))
+        bg = exposed(np.asarray(scene.background, np.float32), scene.exposure)
         return RenderResult(color=images["color"], alpha=images["alpha"],
                             z=images["depth"], normal=images.get("normal"), patch=patch, uv=uv, stats=stats,
                             view=view, aovs=options.aovs, scene_path=scene.path,

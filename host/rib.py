@@ -45,6 +45,8 @@ FILTERS = {"box": "box", "triangle": "triangle", "gaussian": "gaussian", "catmul
            "separable-catmull-rom": "catmull-rom", "mitchell": "mitchell", "lanczos": "lanczos",
            "sinc": "lanczos"}
 SURFACES = ("constant", "matte", "plastic", "paintedplastic", "metal")
+RIB_CHANNELS = {"rgb": ("R", "G", "B"), "rgba": ("R", "G", "B", "A"), "z": ("Z",), "rgbz": ("R", "G", "B", "Z"),
+                "rgbaz": ("R", "G", "B", "A", "Z")}
 _SPACE = r'(?:\s+|#[^\n]*)*'   # whitespace and comments, taken with the token after them
 _NUMBER = r'[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?'
 _NUMBER_START = frozenset("0123456789+-.")
@@ -352,8 +354,8 @@ class _Reader:
         if kind == "framebuffer":
             self.warn(where, f"Display {name!r} \"framebuffer\": no display here, skipped")
             return
-        if mode not in ("rgb", "rgba", "z", "rgbz", "rgbaz"):
-            self.warn(where, f"Display mode {mode!r} is outside the subset (rgb, rgba, z): skipped")
+        if mode not in RIB_CHANNELS:
+            self.warn(where, f"Display mode {mode!r} is outside the subset ({', '.join(RIB_CHANNELS)}): skipped")
             return
         self.options["displays"].append((name.lstrip("+"), kind, mode))
 

@@ -165,6 +165,7 @@ LIGHT_KINDS = ("ambient", "distant", "point", "spot")
 DEFAULT_MATERIAL = Material(name="default")
 
 _TOP_KEYS = ("image", "camera", "lights", "materials", "objects", "animation")  # animation: host/batch.py
+DEFAULT_UP = (0.0, 0.0, 1.0)   # camera.up where a scene gives none
 _IMAGE_KEYS = ("width", "height", "background", "samples", "sampler", "filter", "filter_width", "exposure")
 _CAMERA_KEYS = ("eye", "look_at", "up", "fov_y", "near")
 _LIGHT_KEYS = {
@@ -606,7 +607,7 @@ class _SceneReader:
         f = self.fields(value, "camera", _CAMERA_KEYS, required=("eye", "look_at"))
         eye = _vec3(f["eye"], "camera.eye")
         look_at = _vec3(f["look_at"], "camera.look_at")
-        up = _vec3(f.get("up", (0.0, 0.0, 1.0)), "camera.up")
+        up = _vec3(f.get("up", DEFAULT_UP), "camera.up")
         fov_y = _number(f.get("fov_y", 40.0), "camera.fov_y", lo=0, hi=180, lo_open=True, hi_open=True)
         near = _float32(_number(f.get("near", 0.01), "camera.near", lo=0, lo_open=True), "camera.near")
         with np.errstate(over="ignore"):
@@ -730,7 +731,8 @@ class _SceneReader:
 
     def objects(
         self, value: Any, materials: dict[str, Material]
-    ) -> tuple[np.ndarray, np.ndarray, tuple[ObjectInfo, ...], bool, np.ndarray | None, np.ndarray | None]:
+    ) -> tuple[np.ndarray, np.ndarray, tuple[ObjectInfo, ...], bool, np.ndarray | None, np.ndarray | None,
+               np.ndarray | None]:
         """All objects' patches, their material indices, the ObjectInfos, whether the built-in
         default material is used (it then takes the index after the defined ones), the patches'
         (s, t) corners (None where no object gives `st`) and their cull signs (None where every
@@ -772,12 +774,12 @@ class _SceneReader:
                                             for w, info in zip(weight_chunks, infos)])
         patch_cull = None
         if any(culls):
-            patch_cull = np.repeat(np.array(culls, dtype=np.int8), [info.count for info in infos]).astype(np.int8)
+            patch_cull = np.repeat(np.array(culls, dtype=np.int8), [info.count for info in infos])
         return all_patches, patch_material, tuple(infos), uses_builtin, patch_st, patch_cull, patch_weights
 
     def object(
         self, value: Any, where: str, materials: dict[str, Material]
-    ) -> tuple[str, str, np.ndarray, np.ndarray | None, int]:
+    ) -> tuple[str, str, np.ndarray, np.ndarray | None, int, np.ndarray | None]:
         """The object's name, material name, world-space patches, their (s, t) corners (None
         where it gives no `st`) and its cull sign (Scene.patch_cull)."""
         f = self.fields(value, where, _OBJECT_KEYS)
@@ -957,6 +959,37 @@ def _read_text(path: str) -> str:
     return Path(path).read_bytes().decode("utf-8", errors="replace")
 
 
+def exposed(color: np.ndarray, exposure: tuple) -> np.ndarray:
+    """RenderMan's Exposure (gain, gamma) on linear colour, in its own precision: sign(c) |gain c|^(1/gamma)
+    (the sign kept for filter lobes); the colour itself where the exposure is (1, 1)."""
+    gain, gamma = exposure
+    if (gain, gamma) == (1.0, 1.0):
+        return color
+    t = color.dtype.type
+    return np.sign(color) * np.abs(t(gain) * color) ** t(1.0 / gamma)
+
+
+def read_document(path: str | os.PathLike) -> dict:
+    """A JSON scene file's document; SceneError naming the file (and line) where it cannot be read."""
+    label = os.fsdecode(path)
+    try:
+        if Path(label).exists() and not Path(label).is_file():
+            raise OSError("not a regular file")
+        text = Path(label).read_text(encoding="utf-8-sig")
+    except OSError as e:
+        raise SceneError(f"{label}: cannot read: {_os_reason(e)}") from None
+    except UnicodeDecodeError as e:
+        raise SceneError(f"{label}: cannot read: not UTF-8 text (bad byte at offset {e.start})") from None
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as e:
+        raise SceneError(f"{label}:{e.lineno}:{e.colno}: invalid JSON: {e.msg}") from None
+    except RecursionError:
+        raise SceneError(f"{label}: invalid JSON: nested too deeply") from None
+    except ValueError as e:  # e.g. an integer of more than 4300 digits
+        raise SceneError(f"{label}: invalid JSON: {e}") from None
+
+
 def load_scene(path: str | os.PathLike) -> Scene:
     """Read and validate a JSON scene file (or a RIB file's first frame: host/rib.py); relative file
     names inside resolve against its folder."""
@@ -968,23 +1001,7 @@ def load_scene(path: str | os.PathLike) -> Scene:
             warnings.warn(SceneWarning(f"{label}: {len(frames)} frames: frame {frames[0].number} rendered "
                                        f"(patchcl.rib.read_rib gives every frame)"), stacklevel=2)
         return frames[0].scene
-    try:
-        if Path(label).exists() and not Path(label).is_file():
-            raise OSError("not a regular file")
-        text = Path(label).read_text(encoding="utf-8-sig")
-    except OSError as e:
-        raise SceneError(f"{label}: cannot read: {_os_reason(e)}") from None
-    except UnicodeDecodeError as e:
-        raise SceneError(f"{label}: cannot read: not UTF-8 text (bad byte at offset {e.start})") from None
-    try:
-        data = json.loads(text)
-    except json.JSONDecodeError as e:
-        raise SceneError(f"{label}:{e.lineno}:{e.colno}: invalid JSON: {e.msg}") from None
-    except RecursionError:
-        raise SceneError(f"{label}: invalid JSON: nested too deeply") from None
-    except ValueError as e:  # e.g. an integer of more than 4300 digits
-        raise SceneError(f"{label}: invalid JSON: {e}") from None
-    return scene_from_dict(data, path=label, base_dir=os.path.dirname(label))
+    return scene_from_dict(read_document(label), path=label, base_dir=os.path.dirname(label))
 
 
 def scene_from_dict(d: dict, path: str | None = None, base_dir: str | None = None) -> Scene:

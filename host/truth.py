@@ -52,6 +52,7 @@ from .bezier import bernstein, bernstein_d
 from .camera import make_view
 from .filters import sample_jitter
 from .reference import shade
+from .scene import exposed
 
 BOX_PX = 4.0            # bucketing: largest screen box side of a region
 BUCKET_LEVEL = 12       # bucketing: most halvings per parameter direction
@@ -430,9 +431,7 @@ def cast_points(scene, width, height, sx, sy, progress=False):
         out["uv"][ray] = np.stack([u, v], -1)
         color, normal = shade(scene, patch, u, v, two_sided=True,
                               occlusion=lambda k, pts: occlusion(scene, scene.lights[k], pts))
-        gain, gamma = scene.exposure
-        if (gain, gamma) != (1.0, 1.0):   # as the render (RenderMan's Exposure)
-            color = np.sign(color) * np.abs(gain * color) ** (1.0 / gamma)
+        color = exposed(color, scene.exposure)   # as the render (RenderMan's Exposure)
         out["normal"][ray], out["color"][ray] = normal, color
     out = {k: a.reshape(shape + a.shape[1:]) for k, a in out.items()}
     out["stats"] = stats

@@ -153,7 +153,8 @@ def test_8bit_codes_are_openimageios_conversion():
     """output._code8 (a table lookup) against OpenImageIO's own colour conversion and float -> uint8
     conversion of the same values, a million in [0, 1.2), the edge values and the float32
     neighbours of every step: equal, but within 16 float32 ulps of a step, where OpenImageIO's
-    curve is not monotone (its float pow wiggles there), by at most one code."""
+    curve is not monotone (its float pow wiggles there), by at most one code, at fewer than 100 of
+    the 1.1 million values and about 760 near-step ones."""
     from patchcl.output import _code8, _code_table, _srgb8
     rng = np.random.default_rng(7)
     x = np.concatenate([rng.random(10 ** 6, dtype=np.float32) * 1.2, rng.random(10 ** 5, dtype=np.float32) * 1e-3,

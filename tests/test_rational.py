@@ -9,6 +9,7 @@ import pytest
 import patchcl
 import patchcl.truth as truth
 from patchcl.bases import BASES, to_bezier
+from patchcl.bezier import bernstein
 from patchcl.rib import read_rib
 from conftest import boundary, scene_dict
 
@@ -35,10 +36,7 @@ def cylinder_scene(weights=True, width=48):
 
 
 def rational_points(C, w, u, v):
-    def bern(t):
-        s = 1 - t
-        return np.stack([s ** 3, 3 * t * s * s, 3 * t * t * s, t ** 3], -1)
-    bu, bv = bern(u), bern(v)
+    bu, bv = bernstein(u), bernstein(v)
     q = np.einsum("ni,ijc,nj->nc", bu, C * w[..., None], bv)
     return q / np.einsum("ni,ij,nj->n", bu, w, bv)[:, None]
 

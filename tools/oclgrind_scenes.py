@@ -131,7 +131,8 @@ DEFAULT_CASES = ["layout", "teapot", "two-pass", "chunked", "chunked-2p", "light
 
 
 def rational_scene():
-    """A rational patch: a quarter of a cylinder, exactly (RATIONAL, piece_w)."""
+    """A rational patch (RATIONAL, piece_w): near a quarter of a cylinder (its inner points at 0.5523,
+    not the exact cubic's)."""
     w = np.repeat(np.array([1.0, (1 + 2 * 0.5 ** 0.5) / 3, (1 + 2 * 0.5 ** 0.5) / 3, 1.0])[:, None], 4, 1)
     arc = [(1.0, 0.0), (1.0, 0.5523), (0.5523, 1.0), (0.0, 1.0)]
     G = [[[-0.8 + j / 3 * 1.6, arc[i][1] - 0.5, arc[i][0] - 3.0] for j in range(4)] for i in range(4)]
